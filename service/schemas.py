@@ -1,0 +1,263 @@
+"""Wire schemas of the grasp service (v1), shared by the service and the client SDK.
+
+This module depends on pydantic and the standard library only, so that ``clients``
+can import it without pulling in the service's heavy dependencies. Requests forbid
+unknown fields (a typo in a field name is a 422, not a silently ignored option);
+responses ignore unknown fields so that older clients survive newer servers.
+
+Field names marked *fixed* in the API contract must not be renamed.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Annotated, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+#: Most grasps one request may ask for.
+MAX_TOP_K = 100
+#: Default number of ranked grasps.
+DEFAULT_TOP_K = 10
+#: Default metres per unit of a uint16 depth image (millimetres).
+DEFAULT_DEPTH_SCALE = 0.001
+
+Vec3 = Annotated[list[float], Field(min_length=3, max_length=3)]
+Matrix4 = Annotated[list[Annotated[list[float], Field(min_length=4, max_length=4)]],
+                    Field(min_length=4, max_length=4)]
+
+IDENTITY_4X4: list[list[float]] = [
+    [1.0, 0.0, 0.0, 0.0],
+    [0.0, 1.0, 0.0, 0.0],
+    [0.0, 0.0, 1.0, 0.0],
+    [0.0, 0.0, 0.0, 1.0],
+]
+
+
+def _require_finite(values: list[float], name: str) -> None:
+    for value in values:
+        if not math.isfinite(value):
+            raise ValueError(f"{name} must be finite, got {value!r}")
+
+
+class _Request(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class _Response(BaseModel):
+    model_config = ConfigDict(extra="ignore", protected_namespaces=())
+
+
+# --------------------------------------------------------------------------- requests
+
+
+class DepthImage(_Request):
+    """An encoded depth image."""
+
+    encoding: Literal["png", "npy", "raw"] = Field(
+        description="'png': 16-bit grayscale PNG; 'npy': NumPy .npy of uint16 or float32, 2-D; "
+        "'raw': little-endian bytes, needs dtype, width and height"
+    )
+    data: str = Field(description="The encoded bytes, base64 (standard alphabet).")
+    scale: float = Field(
+        default=DEFAULT_DEPTH_SCALE,
+        gt=0.0,
+        le=1.0,
+        description="Metres per unit for uint16 depth (0.001 = millimetres). float32 depth is metres.",
+    )
+    dtype: Literal["uint16", "float32"] | None = Field(
+        default=None, description="Element type of 'raw' data (little-endian)."
+    )
+    width: int | None = Field(default=None, gt=0, description="Columns of 'raw' data.")
+    height: int | None = Field(default=None, gt=0, description="Rows of 'raw' data.")
+
+    @model_validator(mode="after")
+    def _raw_needs_layout(self) -> DepthImage:
+        if self.encoding == "raw":
+            missing = [n for n in ("dtype", "width", "height") if getattr(self, n) is None]
+            if missing:
+                raise ValueError(f"encoding 'raw' needs {', '.join(missing)}")
+        return self
+
+
+class Intrinsics(_Request):
+    """Pinhole intrinsics K = [[fx, skew, cx], [0, fy, cy], [0, 0, 1]] in pixels."""
+
+    fx: float = Field(gt=0.0, description="Focal length along x, pixels.")
+    fy: float = Field(gt=0.0, description="Focal length along y, pixels.")
+    cx: float = Field(description="Principal point column, pixels.")
+    cy: float = Field(description="Principal point row, pixels.")
+    width: int = Field(gt=0, le=16384, description="Image width, pixels; must match the image.")
+    height: int = Field(gt=0, le=16384, description="Image height, pixels; must match the image.")
+    skew: float = Field(default=0.0, description="Axis skew s of K.")
+
+    @field_validator("fx", "fy", "cx", "cy", "skew")
+    @classmethod
+    def _finite(cls, value: float) -> float:
+        if not math.isfinite(value):
+            raise ValueError("must be finite")
+        return value
+
+
+class Workspace(_Request):
+    """Axis-aligned box in the base frame, metres; points outside are ignored."""
+
+    min: Vec3
+    max: Vec3
+
+    @model_validator(mode="after")
+    def _ordered(self) -> Workspace:
+        _require_finite(self.min, "workspace.min")
+        _require_finite(self.max, "workspace.max")
+        if any(lo >= hi for lo, hi in zip(self.min, self.max, strict=True)):
+            raise ValueError("workspace.min must be below workspace.max on every axis")
+        return self
+
+
+class ExcludeRegion(_Request):
+    """A sphere (base frame, metres) in which no grasp may be returned."""
+
+    position: Vec3
+    radius: float = Field(gt=0.0, le=10.0)
+
+    @field_validator("position")
+    @classmethod
+    def _finite(cls, value: list[float]) -> list[float]:
+        _require_finite(value, "position")
+        return value
+
+
+class PredictOptions(_Request):
+    """Every field of a predict request except the depth image itself.
+
+    This is also the JSON of the ``request`` part of a multipart request.
+    """
+
+    intrinsics: Intrinsics
+    camera_to_base: Matrix4 = Field(
+        default_factory=lambda: [row[:] for row in IDENTITY_4X4],
+        description="4x4 rigid transform, p_base = T @ p_camera. Identity: answer in the camera frame.",
+    )
+    top_k: int = Field(default=DEFAULT_TOP_K, ge=1, le=MAX_TOP_K)
+    policy: Literal["learned", "analytic"] | None = Field(
+        default=None, description="Absent: the server's default ('learned' whenever a model is loaded)."
+    )
+    model: str | None = Field(
+        default=None, description="Name of a loaded model to use for the learned policy."
+    )
+    mask: str | None = Field(
+        default=None,
+        description="ROI image (PNG or NPY, base64), same size as the depth; nonzero = may be grasped.",
+    )
+    workspace: Workspace | None = None
+    depth_range: Annotated[list[float], Field(min_length=2, max_length=2)] | None = Field(
+        default=None, description="[near, far] metres along the optical axis."
+    )
+    min_separation: float | None = Field(
+        default=None, ge=0.0, le=10.0, description="Metres between any two returned grasps."
+    )
+    exclude: list[ExcludeRegion] = Field(default_factory=list, max_length=1000)
+    max_approach_angle_deg: float | None = Field(default=None, ge=0.0, le=180.0)
+    approach_axis: Vec3 | None = Field(
+        default=None,
+        description="Reference direction in the base frame for max_approach_angle_deg "
+        "(default: straight down, [0, 0, -1]).",
+    )
+    cup_radius: float | None = Field(default=None, gt=0.001, le=0.1, description="Metres.")
+
+    @field_validator("camera_to_base")
+    @classmethod
+    def _finite_matrix(cls, value: list[list[float]]) -> list[list[float]]:
+        for row in value:
+            _require_finite(row, "camera_to_base")
+        return value
+
+    @field_validator("depth_range")
+    @classmethod
+    def _range(cls, value: list[float] | None) -> list[float] | None:
+        if value is not None:
+            _require_finite(value, "depth_range")
+            near, far = value
+            if not (0.0 <= near < far):
+                raise ValueError("depth_range must be [near, far] with 0 <= near < far")
+        return value
+
+    @field_validator("approach_axis")
+    @classmethod
+    def _axis(cls, value: list[float] | None) -> list[float] | None:
+        if value is not None:
+            _require_finite(value, "approach_axis")
+            if math.sqrt(sum(v * v for v in value)) < 1e-9:
+                raise ValueError("approach_axis must be a non-zero vector")
+        return value
+
+
+class PredictRequest(PredictOptions):
+    """JSON body of ``POST /v1/predict``."""
+
+    depth: DepthImage
+
+
+# --------------------------------------------------------------------------- responses
+
+
+class Grasp(_Response):
+    rank: int = Field(description="0-based position in the fallback order.")
+    score: float = Field(ge=0.0, le=1.0, description="Predicted probability of a sealed pick.")
+    position: list[float] = Field(description="Contact point [x, y, z], metres, in `frame`.")
+    approach: list[float] = Field(description="Unit vector the cup travels along, in `frame`.")
+    normal: list[float] = Field(description="Outward unit surface normal, in `frame`.")
+    quaternion: list[float] = Field(description="Tool frame orientation [x, y, z, w].")
+    pixel: list[float] = Field(description="[u, v] of the contact in the input image.")
+    pregrasp_position: list[float] | None = Field(
+        default=None, description="A point back along the approach, clear of the surface."
+    )
+
+
+class ModelRef(_Response):
+    name: str
+    version: str
+    sha256: str
+
+
+class PredictResponse(_Response):
+    grasps: list[Grasp]
+    frame: Literal["base", "camera"]
+    model: ModelRef
+    policy: Literal["learned", "analytic"] | None = None
+    request_id: str
+    timings_ms: dict[str, float]
+    num_points: int | None = None
+    warnings: list[str] = Field(default_factory=list)
+
+
+class ErrorDetail(_Response):
+    code: str
+    message: str
+    request_id: str
+
+
+class ErrorResponse(_Response):
+    error: ErrorDetail
+
+
+class ModelCard(_Response):
+    name: str
+    version: str
+    sha256: str
+    policy: Literal["learned", "analytic"]
+    num_points: int | None = None
+    default: bool = False
+    metrics: dict[str, float] = Field(default_factory=dict)
+    inputs: list[dict[str, object]] = Field(default_factory=list)
+    outputs: list[dict[str, object]] = Field(default_factory=list)
+
+
+class ModelsResponse(_Response):
+    models: list[ModelCard]
+    default_policy: Literal["learned", "analytic"]
+
+
+class HealthResponse(_Response):
+    status: str
+    detail: str | None = None
