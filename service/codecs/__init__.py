@@ -1,0 +1,1 @@
+"""Decoders of the images a request carries (depth and ROI mask)."""
