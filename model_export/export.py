@@ -1,0 +1,522 @@
+"""Export a trained grasp network to a verified, self-describing ONNX bundle.
+
+The whole inference path (backbone, sampler, classifier) becomes ONE ``model.onnx``
+with its weights inside (no ``.onnx.data`` beside it). Before anything is written,
+onnxruntime must reproduce torch on held-out scenes: every point score within
+``PARITY_TOLERANCE`` and exactly the same sampled indices, in the same order, with no
+NaN or infinity anywhere. A model that fails is never written. Beside the model go a
+``manifest.json`` (``service.inference.manifest.Manifest``) that the service verifies
+and reads its preprocessing from, and a human-readable ``MODEL_CARD.md``.
+
+Why parity is checked rather than trusted: torch's dynamo exporter runs an ONNX
+optimiser that folds tiny added constants away (``1 / (d + 1e-8)`` became ``1 / d``
+and produced NaN in onnxruntime while torch was fine). The exporter is therefore run
+with its optimiser first and, when that graph fails parity, once more without it; the
+manifest records which graph shipped.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import logging
+import math
+import os
+import tempfile
+import time
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import onnxruntime as ort
+import torch
+
+from service.geometry.sampling import fps_with_padding
+from service.inference.manifest import (
+    INPUT_NAMES,
+    MANIFEST_FILE,
+    MODEL_CARD_FILE,
+    MODEL_FILE,
+    OUTPUT_NAMES,
+    Manifest,
+    ParityReport,
+    TensorSpec,
+    canonical_json_sha256,
+    load_bundle,
+    sha256_bytes,
+    sha256_file,
+)
+from service.inference.session import GraspSession, SessionConfig
+
+logger = logging.getLogger(__name__)
+
+#: ONNX opset of exported graphs; pinned so that a torch upgrade cannot change it silently.
+EXPORT_OPSET = 20
+#: Largest |torch − onnxruntime| allowed on any point or sample score.
+PARITY_TOLERANCE = 1e-4
+#: Held-out scenes the parity check runs on.
+DEFAULT_PARITY_SCENES = 8
+#: Seed of the parity check's scene choice and FPS starts (reproducible exports).
+PARITY_SEED = 20261214
+#: Name given to exported models unless the caller names them.
+DEFAULT_MODEL_NAME = "suction-pointnet2"
+
+# Synthetic parity scenes: a table with boxes and balls on it, base frame, z up, metres.
+_TABLE_HALF_EXTENT_M = 0.25
+_SYNTH_POINTS_PER_SCENE = 20000
+_SYNTH_MAX_OBJECTS = 4
+_SYNTH_BOX_HALF_M = (0.02, 0.06)
+_SYNTH_BALL_RADIUS_M = (0.02, 0.045)
+_SYNTH_NOISE_M = 0.001
+
+
+class ExportError(RuntimeError):
+    """The checkpoint cannot be exported (bad checkpoint, exporter failure)."""
+
+
+class ParityError(ExportError):
+    """onnxruntime does not reproduce torch closely enough; nothing was written."""
+
+
+@dataclass(frozen=True)
+class ParityScene:
+    """One network input: ``points_m`` and ``normals`` (N, 3) float32, FPS order, base frame."""
+
+    points_m: np.ndarray
+    normals: np.ndarray
+    label: str
+
+
+@dataclass(frozen=True)
+class ExportedGraph:
+    """A serialised ONNX model and how it was produced."""
+
+    onnx_bytes: bytes
+    opset: int
+    optimized: bool
+    inputs: tuple[TensorSpec, ...]
+    outputs: tuple[TensorSpec, ...]
+
+
+@dataclass
+class ExportInputs:
+    """Everything besides the network that the manifest must carry."""
+
+    num_points: int
+    preprocess: dict[str, Any]
+    cup_radius_m: float
+    positive_threshold: float
+    training_config: dict[str, Any]
+    name: str = DEFAULT_MODEL_NAME
+    version: str | None = None
+    metrics: dict[str, float] = field(default_factory=dict)
+    dataset_card_sha256: str | None = None
+    dataset_description: str = "synthetic parity clouds only (no dataset given)"
+    training: dict[str, Any] = field(default_factory=dict)
+
+
+# --------------------------------------------------------------------------- export
+
+
+def _single_file_model_bytes(program: Any) -> bytes:
+    """Serialise an ``ONNXProgram`` with every initializer inside the ModelProto."""
+    proto = program.model_proto
+    for initializer in proto.graph.initializer:
+        if initializer.data_location == initializer.EXTERNAL:
+            raise ExportError(
+                f"initializer {initializer.name!r} is stored externally; the bundle must be one file"
+            )
+    return proto.SerializeToString()
+
+
+def _specs_from_session(session: GraspSession) -> tuple[tuple[TensorSpec, ...], tuple[TensorSpec, ...]]:
+    def spec(sig: Any) -> TensorSpec:
+        return TensorSpec(name=sig.name, dtype=sig.dtype, shape=list(sig.shape))
+
+    return tuple(spec(s) for s in session.inputs), tuple(spec(s) for s in session.outputs)
+
+
+def export_graph(model: torch.nn.Module, num_points: int, *, optimize: bool = True) -> ExportedGraph:
+    """Trace ``model`` (eval mode) for a batch of one cloud of ``num_points`` into ONNX bytes.
+
+    The graph's inputs are ``points`` and ``normals`` (1, N, 3) float32; its outputs
+    ``point_scores`` (1, N), ``sample_indices`` (1, M) int64 and ``sample_scores`` (1, M).
+    Shapes are static: the service always feeds exactly ``num_points`` points.
+    """
+    model.eval()
+    generator = torch.Generator().manual_seed(PARITY_SEED)
+    example_points = torch.rand((1, num_points, 3), generator=generator) * _TABLE_HALF_EXTENT_M
+    example_normals = torch.nn.functional.normalize(
+        torch.randn((1, num_points, 3), generator=generator), dim=-1
+    )
+    # The exporter reports progress on stdout; keep a CLI's output to our own lines.
+    with contextlib.redirect_stdout(io.StringIO()), torch.no_grad():
+        try:
+            program = torch.onnx.export(
+                model,
+                (example_points, example_normals),
+                f=None,
+                dynamo=True,
+                external_data=False,
+                optimize=optimize,
+                opset_version=EXPORT_OPSET,
+                input_names=list(INPUT_NAMES),
+                output_names=list(OUTPUT_NAMES),
+                verbose=False,
+            )
+        except Exception as exc:  # the exporter raises many unrelated types
+            raise ExportError(f"torch.onnx.export failed: {exc}") from exc
+    onnx_bytes = _single_file_model_bytes(program)
+    session = GraspSession(onnx_bytes, SessionConfig(warmup_runs=0))
+    inputs, outputs = _specs_from_session(session)
+    if tuple(s.name for s in inputs) != INPUT_NAMES or tuple(s.name for s in outputs) != OUTPUT_NAMES:
+        raise ExportError(
+            f"exported graph has inputs {[s.name for s in inputs]} and outputs "
+            f"{[s.name for s in outputs]}; expected {list(INPUT_NAMES)} -> {list(OUTPUT_NAMES)}"
+        )
+    return ExportedGraph(onnx_bytes, EXPORT_OPSET, optimize, inputs, outputs)
+
+
+# --------------------------------------------------------------------------- parity
+
+
+def check_parity(
+    model: torch.nn.Module,
+    onnx_bytes: bytes,
+    scenes: Sequence[ParityScene],
+    *,
+    source: str,
+    tolerance: float = PARITY_TOLERANCE,
+) -> ParityReport:
+    """Run torch and onnxruntime on every scene; raise ``ParityError`` on any mismatch.
+
+    Fails when any output is non-finite, any point or sample score differs by more
+    than ``tolerance``, or the sampled indices differ in value or order.
+    """
+    if not scenes:
+        raise ParityError("no parity scenes")
+    session = GraspSession(onnx_bytes, SessionConfig(warmup_runs=0))
+    model.eval()
+    worst_point = worst_sample = 0.0
+    failures: list[str] = []
+    for scene in scenes:
+        with torch.no_grad():
+            ref = model(torch.from_numpy(scene.points_m)[None], torch.from_numpy(scene.normals)[None])
+        ref_points, ref_idx, ref_samples = (t[0].cpu().numpy() for t in ref)
+        got = session.run(scene.points_m, scene.normals)
+        for label, array in (("torch", ref_points), ("torch", ref_samples),
+                             ("onnxruntime", got.point_scores), ("onnxruntime", got.sample_scores)):
+            if not np.all(np.isfinite(array)):
+                failures.append(f"{scene.label}: {label} produced non-finite scores")
+        if failures:
+            continue
+        d_point = float(np.max(np.abs(ref_points - got.point_scores)))
+        d_sample = float(np.max(np.abs(ref_samples - got.sample_scores)))
+        worst_point, worst_sample = max(worst_point, d_point), max(worst_sample, d_sample)
+        if d_point > tolerance or d_sample > tolerance:
+            failures.append(
+                f"{scene.label}: score difference {max(d_point, d_sample):.3g} > {tolerance:g}"
+            )
+        if ref_idx.shape != got.sample_indices.shape or not np.array_equal(
+            ref_idx.astype(np.int64), got.sample_indices
+        ):
+            differing = int(np.sum(ref_idx.astype(np.int64) != got.sample_indices)) \
+                if ref_idx.shape == got.sample_indices.shape else ref_idx.size
+            failures.append(f"{scene.label}: {differing} of {ref_idx.size} sampled indices differ")
+    if failures:
+        raise ParityError("onnxruntime does not match torch: " + "; ".join(failures))
+    return ParityReport(
+        scenes=len(scenes), source=source, max_abs_point_score_diff=worst_point,
+        max_abs_sample_score_diff=worst_sample, sample_indices_equal=True, tolerance=tolerance,
+    )
+
+
+def export_with_parity(
+    model: torch.nn.Module, num_points: int, scenes: Sequence[ParityScene], *, source: str
+) -> tuple[ExportedGraph, ParityReport]:
+    """Export with the ONNX optimiser; if that graph fails parity, without it.
+
+    Raises ``ParityError`` (naming both attempts) when neither graph matches torch.
+    """
+    errors: list[str] = []
+    for optimize in (True, False):
+        graph = export_graph(model, num_points, optimize=optimize)
+        try:
+            report = check_parity(model, graph.onnx_bytes, scenes, source=source)
+        except ParityError as exc:
+            logger.warning("export with optimize=%s failed parity: %s", optimize, exc)
+            errors.append(f"optimize={optimize}: {exc}")
+            continue
+        return graph, report
+    raise ParityError(" | ".join(errors))
+
+
+# --------------------------------------------------------------------------- scenes
+
+
+def _sample_box_faces(rng: np.random.Generator, center: np.ndarray, half: np.ndarray,
+                      count: int) -> tuple[np.ndarray, np.ndarray]:
+    """Points and outward normals on the top and four side faces of an axis-aligned box."""
+    faces = []  # (axis, sign)
+    for axis in range(3):
+        for sign in (-1.0, 1.0):
+            if axis == 2 and sign < 0:
+                continue  # the bottom face rests on the table
+            faces.append((axis, sign))
+    areas = np.array([np.prod(np.delete(2 * half, axis)) for axis, _ in faces])
+    choice = rng.choice(len(faces), size=count, p=areas / areas.sum())
+    local = rng.uniform(-1.0, 1.0, (count, 3)) * half
+    normals = np.zeros((count, 3))
+    for k, (axis, sign) in enumerate(faces):
+        rows = choice == k
+        local[rows, axis] = sign * half[axis]
+        normals[rows, axis] = sign
+    return center + local, normals
+
+
+def _sample_ball_cap(rng: np.random.Generator, center: np.ndarray, radius: float,
+                     count: int) -> tuple[np.ndarray, np.ndarray]:
+    """Points and outward normals on the part of a sphere above the table plane."""
+    directions = rng.normal(size=(count, 3))
+    directions /= np.linalg.norm(directions, axis=1, keepdims=True)
+    directions[:, 2] = np.abs(directions[:, 2])
+    return center + radius * directions, directions
+
+
+def synthetic_scene(rng: np.random.Generator, num_points: int, label: str) -> ParityScene:
+    """A table-top clutter cloud in FPS order: boxes and balls on a plane at z = 0.
+
+    Noise on the points (not on the normals) keeps FPS and the network away from the
+    exact ties a perfect grid would create.
+    """
+    parts_p, parts_n = [], []
+    table_count = _SYNTH_POINTS_PER_SCENE // 2
+    table = np.column_stack([
+        rng.uniform(-_TABLE_HALF_EXTENT_M, _TABLE_HALF_EXTENT_M, (table_count, 2)),
+        np.zeros(table_count),
+    ])
+    parts_p.append(table)
+    parts_n.append(np.tile([0.0, 0.0, 1.0], (table_count, 1)))
+    num_objects = int(rng.integers(1, _SYNTH_MAX_OBJECTS + 1))
+    per_object = (_SYNTH_POINTS_PER_SCENE - table_count) // num_objects
+    for _ in range(num_objects):
+        xy = rng.uniform(-0.6, 0.6, 2) * _TABLE_HALF_EXTENT_M
+        if rng.random() < 0.5:
+            half = rng.uniform(*_SYNTH_BOX_HALF_M, 3)
+            p, n = _sample_box_faces(rng, np.array([xy[0], xy[1], half[2]]), half, per_object)
+        else:
+            radius = float(rng.uniform(*_SYNTH_BALL_RADIUS_M))
+            p, n = _sample_ball_cap(rng, np.array([xy[0], xy[1], radius]), radius, per_object)
+        parts_p.append(p)
+        parts_n.append(n)
+    points = np.concatenate(parts_p) + rng.normal(0.0, _SYNTH_NOISE_M, (sum(map(len, parts_p)), 3))
+    normals = np.concatenate(parts_n)
+    order = fps_with_padding(points, num_points, rng)
+    return ParityScene(points[order].astype(np.float32), normals[order].astype(np.float32), label)
+
+
+def synthetic_scenes(num_points: int, count: int = DEFAULT_PARITY_SCENES,
+                     seed: int = PARITY_SEED) -> list[ParityScene]:
+    """``count`` reproducible synthetic parity scenes of ``num_points`` points each."""
+    rng = np.random.default_rng(seed)
+    return [synthetic_scene(rng, num_points, f"synthetic-{i}") for i in range(count)]
+
+
+def scenes_from_records(records: Iterable[Any], num_points: int, count: int = DEFAULT_PARITY_SCENES,
+                        seed: int = PARITY_SEED) -> list[ParityScene]:
+    """Parity scenes from dataset records (``points_base_m``, ``normals_base`` attributes).
+
+    Each record's cloud is put in FPS order with the shared sampler, as training does;
+    records with no points are skipped.
+    """
+    rng = np.random.default_rng(seed)
+    scenes: list[ParityScene] = []
+    for index, record in enumerate(records):
+        if len(scenes) >= count:
+            break
+        points = np.asarray(record.points_base_m, dtype=np.float32)
+        normals = np.asarray(record.normals_base, dtype=np.float32)
+        if points.shape[0] == 0:
+            continue
+        order = fps_with_padding(points, num_points, rng)
+        label = str(getattr(record, "scene_id", f"record-{index}"))
+        scenes.append(ParityScene(points[order], normals[order], label))
+    return scenes
+
+
+# --------------------------------------------------------------------------- bundle
+
+
+def _default_version(created: datetime, onnx_sha256: str) -> str:
+    return f"{created:%Y.%m.%d}-{onnx_sha256[:8]}"
+
+
+def build_manifest(graph: ExportedGraph, parity: ParityReport, info: ExportInputs,
+                   created: datetime | None = None) -> Manifest:
+    """The manifest describing ``graph`` and how it was trained."""
+    created = created or datetime.now(UTC)
+    digest = sha256_bytes(graph.onnx_bytes)
+    samples_shape = graph.outputs[OUTPUT_NAMES.index("sample_indices")].shape
+    num_samples = samples_shape[-1]
+    if not isinstance(num_samples, int):
+        raise ExportError(f"sample count must be static, graph says {samples_shape}")
+    return Manifest(
+        name=info.name,
+        version=info.version or _default_version(created, digest),
+        created=created.isoformat(timespec="seconds"),
+        sha256=digest,
+        inputs=list(graph.inputs),
+        outputs=list(graph.outputs),
+        num_points=info.num_points,
+        num_samples=num_samples,
+        preprocess=info.preprocess,
+        cup_radius_m=info.cup_radius_m,
+        positive_threshold=info.positive_threshold,
+        training_config=info.training_config,
+        training_config_sha256=canonical_json_sha256(info.training_config),
+        dataset_card_sha256=info.dataset_card_sha256,
+        metrics=info.metrics,
+        opset=graph.opset,
+        onnxruntime_version=ort.__version__,
+        torch_version=torch.__version__,
+        parity=parity,
+        exporter={"dynamo": True, "optimized": graph.optimized, "single_file": True},
+        training=info.training,
+    )
+
+
+def _fmt(value: Any) -> str:
+    if isinstance(value, float):
+        return f"{value:.4g}"
+    return str(value)
+
+
+def render_model_card(manifest: Manifest, dataset_description: str) -> str:
+    """A human-readable ``MODEL_CARD.md`` for ``manifest``."""
+    lines = [
+        f"# Model card: {manifest.name} {manifest.version}",
+        "",
+        f"- sha256 of `{manifest.file}`: `{manifest.sha256}`",
+        f"- exported: {manifest.created} (torch {manifest.torch_version}, ONNX opset "
+        f"{manifest.opset}, onnxruntime {manifest.onnxruntime_version})",
+        f"- input: {manifest.num_points} points with normals, base frame, farthest-point order",
+        f"- output: a score in [0, 1] per point and {manifest.num_samples} sampled candidates",
+        "",
+        "## Intended use",
+        "",
+        "Ranking suction grasp contacts on rigid objects seen by a depth camera looking at "
+        "a table or bin, for a single suction cup of radius "
+        f"{manifest.cup_radius_m * 100:.1f} cm. A score is the network's estimate of the "
+        "probability that a suction at that point, approached along the estimated surface "
+        f"normal, seals and holds; points scoring at least {manifest.positive_threshold:g} "
+        "are the network's positives. The service feeds the network with the preprocessing "
+        "below, read from `manifest.json`.",
+        "",
+        "## Data",
+        "",
+        dataset_description,
+        "",
+        f"- dataset card sha256: `{manifest.dataset_card_sha256 or 'none'}`",
+        f"- training config sha256: `{manifest.training_config_sha256}`",
+        "",
+        "## Training",
+        "",
+    ]
+    if manifest.training:
+        lines += [f"- {key}: {_fmt(value)}" for key, value in sorted(manifest.training.items())]
+    else:
+        lines.append("- no training facts were recorded in the checkpoint")
+    lines += ["", "## Held-out metrics", ""]
+    if manifest.metrics:
+        lines += ["| metric | value |", "|---|---|"]
+        lines += [f"| {key} | {_fmt(value)} |" for key, value in sorted(manifest.metrics.items())]
+    else:
+        lines.append("No evaluation was run before export; this model has no measured metrics.")
+    lines += [
+        "",
+        "## Export parity",
+        "",
+        f"onnxruntime against torch on {manifest.parity.scenes} scenes ({manifest.parity.source}): "
+        f"largest point-score difference {manifest.parity.max_abs_point_score_diff:.2e}, "
+        f"sample-score difference {manifest.parity.max_abs_sample_score_diff:.2e} "
+        f"(tolerance {manifest.parity.tolerance:g}); sampled indices identical.",
+        "",
+        "## Preprocessing",
+        "",
+        "```json",
+        json.dumps(manifest.preprocess, indent=2, sort_keys=True),
+        "```",
+        "",
+        "## Limits",
+        "",
+        "- Trained on synthetic, rendered scenes only; real sensors add noise, holes and "
+        "reflections the training data may not cover, so check it on your own camera first.",
+        "- The score judges a single suction cup of the radius above; other cups need "
+        "another model or the analytic policy.",
+        "- Transparent, very dark or specular objects give no depth and cannot be grasped "
+        "where the camera sees nothing.",
+        "- Scores are not calibrated probabilities beyond what the held-out metrics show.",
+        "",
+    ]
+    return "\n".join(lines)
+
+
+def write_bundle(out_dir: Path, graph: ExportedGraph, manifest: Manifest, card: str) -> Path:
+    """Write ``model.onnx``, ``manifest.json`` and ``MODEL_CARD.md`` into ``out_dir``.
+
+    Each file goes to a temporary name first and is renamed into place, so a crash
+    mid-write never leaves a manifest beside a model it does not describe.
+    """
+    out_dir.mkdir(parents=True, exist_ok=True)
+    for name, payload in ((MODEL_FILE, graph.onnx_bytes),
+                          (MODEL_CARD_FILE, card.encode("utf-8")),
+                          (MANIFEST_FILE, manifest.to_json().encode("utf-8"))):
+        fd, tmp = tempfile.mkstemp(dir=out_dir, prefix=f".{name}.")
+        with os.fdopen(fd, "wb") as handle:
+            handle.write(payload)
+        os.replace(tmp, out_dir / name)
+    written = sha256_file(out_dir / MODEL_FILE)
+    if written != manifest.sha256:
+        raise ExportError(f"{out_dir / MODEL_FILE} reads back with sha256 {written}")
+    return out_dir
+
+
+def export_model(model: torch.nn.Module, out_dir: str | Path, info: ExportInputs,
+                 scenes: Sequence[ParityScene] | None = None,
+                 source: str = "synthetic") -> Manifest:
+    """Export ``model`` to a verified bundle in ``out_dir`` and return its manifest.
+
+    ``scenes`` default to reproducible synthetic clouds. Nothing is written unless
+    parity holds; after writing, the bundle is loaded the way the service loads it.
+    """
+    if scenes is None:
+        scenes, source = synthetic_scenes(info.num_points), "synthetic"
+    started = time.perf_counter()
+    graph, parity = export_with_parity(model, info.num_points, scenes, source=source)
+    manifest = build_manifest(graph, parity, info)
+    card = render_model_card(manifest, info.dataset_description)
+    out = write_bundle(Path(out_dir), graph, manifest, card)
+    load_bundle(out, SessionConfig(warmup_runs=1))
+    logger.info(
+        "exported %s %s to %s in %.1f s (parity %.2e over %d %s scenes, optimize=%s)",
+        manifest.name, manifest.version, out, time.perf_counter() - started,
+        parity.max_abs_point_score_diff, parity.scenes, source, graph.optimized,
+    )
+    return manifest
+
+
+def numeric_metrics(evaluation: Any, prefix: str = "") -> dict[str, float]:
+    """Flatten the numbers of an evaluation JSON into ``{"a.b": value}`` (finite floats only)."""
+    out: dict[str, float] = {}
+    if isinstance(evaluation, dict):
+        for key, value in evaluation.items():
+            out.update(numeric_metrics(value, f"{prefix}{key}."))
+    elif isinstance(evaluation, bool):
+        pass
+    elif isinstance(evaluation, int | float) and math.isfinite(float(evaluation)):
+        out[prefix.rstrip(".")] = float(evaluation)
+    return out
