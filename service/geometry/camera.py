@@ -54,13 +54,16 @@ class CameraIntrinsics:
         for name in ("fx", "fy", "cx", "cy", "skew"):
             value = float(getattr(self, name))
             if not math.isfinite(value):
-                raise InvalidFieldError(f"must be finite, got {value!r}", field=f"intrinsics.{name}")
+                raise InvalidFieldError(
+                    f"must be finite, got {value!r}", field=f"intrinsics.{name}"
+                )
             object.__setattr__(self, name, value)
         for name in ("fx", "fy"):
             value = getattr(self, name)
             if not MIN_FOCAL_PX <= value <= MAX_FOCAL_PX:
                 raise InvalidFieldError(
-                    f"focal length must be in [{MIN_FOCAL_PX:g}, {MAX_FOCAL_PX:g}] pixels, got {value!r}",
+                    f"focal length must be in [{MIN_FOCAL_PX:g}, {MAX_FOCAL_PX:g}] pixels, "
+                    f"got {value!r}",
                     field=f"intrinsics.{name}",
                 )
         for name in ("width", "height"):
@@ -85,7 +88,7 @@ class CameraIntrinsics:
             )
 
     @property
-    def K(self) -> np.ndarray:
+    def K(self) -> np.ndarray:  # noqa: N802 - the conventional name of the camera matrix
         """The 3x3 camera matrix, float64."""
         return np.array(
             [[self.fx, self.skew, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]],
@@ -122,7 +125,9 @@ class CameraIntrinsics:
         )
 
 
-def check_image_shape(image: np.ndarray, intrinsics: CameraIntrinsics, *, what: str = "depth") -> None:
+def check_image_shape(
+    image: np.ndarray, intrinsics: CameraIntrinsics, *, what: str = "depth"
+) -> None:
     """Raise ``InvalidFieldError`` unless ``image`` is 2-D of shape (height, width)."""
     if image.ndim != 2:
         raise InvalidFieldError(f"{what} image must be 2-D, got shape {image.shape}", field=what)

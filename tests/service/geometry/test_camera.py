@@ -32,7 +32,8 @@ def intrinsics_and_depth(draw: st.DrawFn) -> tuple[CameraIntrinsics, np.ndarray]
     rng = np.random.default_rng(seed)
     depth = rng.uniform(0.1, 5.0, size=(height, width)).astype(np.float32)
     holes = rng.random((height, width)) < 0.2
-    depth[holes] = rng.choice(np.array([0.0, np.nan, np.inf, -np.inf], dtype=np.float32), holes.sum())
+    bad = np.array([0.0, np.nan, np.inf, -np.inf], dtype=np.float32)
+    depth[holes] = rng.choice(bad, holes.sum())
     return intr, depth
 
 

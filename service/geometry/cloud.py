@@ -1,0 +1,106 @@
+"""Point-cloud filters: depth range, workspace box, voxel downsampling, outlier removal.
+
+Every filter returns a boolean mask or an index array instead of filtered copies, so the
+caller applies the same selection to every per-point array it carries (points in both
+frames, pixels, normals) and they stay aligned.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import open3d as o3d
+from scipy.spatial import cKDTree
+
+#: KD-tree queries use both cores of the serving machine.
+KDTREE_WORKERS = -1
+#: Resolution of the "distance to the voxel centre" tie-break of voxel_downsample.
+_CENTRE_RANK_LEVELS = 1023
+
+
+def depth_range_mask(depth_m: np.ndarray, near_m: float, far_m: float) -> np.ndarray:
+    """(H, W) bool: depth is a reading and ``near_m <= depth <= far_m`` (metres)."""
+    with np.errstate(invalid="ignore"):
+        return np.isfinite(depth_m) & (depth_m > 0) & (depth_m >= near_m) & (depth_m <= far_m)
+
+
+def box_mask(points_m: np.ndarray, lo_m: np.ndarray, hi_m: np.ndarray) -> np.ndarray:
+    """(N,) bool: points (N, 3) inside the axis-aligned box [lo, hi] (same frame, metres)."""
+    lo = np.asarray(lo_m, dtype=points_m.dtype)
+    hi = np.asarray(hi_m, dtype=points_m.dtype)
+    return np.all((points_m >= lo) & (points_m <= hi), axis=1)
+
+
+def voxel_downsample(points_m: np.ndarray, voxel_size_m: float) -> np.ndarray:
+    """One real point per occupied voxel: the one nearest the centre of its voxel.
+
+    Args:
+        points_m: (N, 3) float, metres, any frame.
+        voxel_size_m: edge of the cubic voxels (grid anchored at the origin of the frame).
+
+    Returns:
+        (K,) int64 indices into ``points_m``, ascending (so the input order, e.g. the
+        row-major pixel order of a back-projected image, is kept).
+    """
+    num = points_m.shape[0]
+    if num == 0 or voxel_size_m <= 0:
+        return np.arange(num, dtype=np.int64)
+    # Column-wise on contiguous copies: (N, 3) reductions along axis 0 are strided and
+    # several times slower on a 300k-point image cloud.
+    keys = np.zeros(num, dtype=np.int64)
+    dist_sq = np.zeros(num, dtype=np.float64)
+    for axis in range(3):
+        scaled = np.ascontiguousarray(points_m[:, axis], dtype=np.float64) / voxel_size_m
+        cell = np.floor(scaled)
+        frac = scaled - cell - 0.5
+        dist_sq += frac * frac
+        cell_int = cell.astype(np.int64)
+        low = cell_int.min()
+        cell_int -= low
+        keys = keys * (int(cell_int.max()) + 1) + cell_int
+    # Squared distance to the voxel centre is in [0, 0.75] voxel units; quantised, it
+    # breaks ties inside a voxel in the same integer sort that groups the voxels.
+    rank = (dist_sq * (_CENTRE_RANK_LEVELS / 0.75)).astype(np.int64)
+    if int(keys.max()) >= np.iinfo(np.int64).max // (_CENTRE_RANK_LEVELS + 1):
+        raise ValueError("cloud too large for this voxel size")
+    order = np.argsort(keys * (_CENTRE_RANK_LEVELS + 1) + rank)
+    sorted_keys = keys[order]
+    first = np.r_[True, sorted_keys[1:] != sorted_keys[:-1]]
+    return np.sort(order[first])
+
+
+def _o3d_cloud(points_m: np.ndarray) -> o3d.geometry.PointCloud:
+    return o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points_m.astype(np.float64)))
+
+
+def _mask_from_indices(num: int, kept: list[int]) -> np.ndarray:
+    mask = np.zeros(num, dtype=bool)
+    mask[np.asarray(kept, dtype=np.int64)] = True
+    return mask
+
+
+def statistical_outlier_mask(
+    points_m: np.ndarray, num_neighbors: int, std_ratio: float
+) -> np.ndarray:
+    """(N,) bool keep-mask: drop points whose mean distance to their ``num_neighbors``
+    nearest neighbours exceeds the cloud's mean of that distance by ``std_ratio`` std.
+
+    Open3D's ``remove_statistical_outlier`` (about 1.5x faster here than a scipy
+    KD-tree query of the same neighbours).
+    """
+    num = points_m.shape[0]
+    if num <= num_neighbors:
+        return np.ones(num, dtype=bool)
+    _, kept = _o3d_cloud(points_m).remove_statistical_outlier(num_neighbors, std_ratio)
+    return _mask_from_indices(num, kept)
+
+
+def radius_outlier_mask(points_m: np.ndarray, radius_m: float, min_neighbors: int) -> np.ndarray:
+    """(N,) bool keep-mask: keep points with at least ``min_neighbors`` other points
+    within ``radius_m`` (metres)."""
+    num = points_m.shape[0]
+    if num == 0:
+        return np.ones(0, dtype=bool)
+    counts = cKDTree(points_m).query_ball_point(
+        points_m, r=radius_m, return_length=True, workers=KDTREE_WORKERS
+    )
+    return (np.asarray(counts) - 1) >= min_neighbors

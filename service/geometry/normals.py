@@ -1,0 +1,92 @@
+"""Surface normals, oriented toward the camera (the outward side of an observed surface).
+
+Two estimators: Open3D's ``estimate_normals`` over a whole cloud (hybrid KD-tree
+search), and a local plane fit evaluated only at query points (candidates), which is
+cheaper when only a few hundred normals are needed.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import open3d as o3d
+from scipy.spatial import cKDTree
+
+#: Neighbours below which a plane fit is not trusted.
+MIN_PLANE_FIT_NEIGHBORS = 3
+_CAMERA_ORIGIN = np.zeros(3)
+
+
+def orient_toward(normals: np.ndarray, points_m: np.ndarray, viewpoint_m: np.ndarray) -> np.ndarray:
+    """Flip normals (N, 3) so each points toward ``viewpoint_m`` (3,) from its point."""
+    to_view = np.asarray(viewpoint_m, dtype=points_m.dtype) - points_m
+    flip = np.einsum("ij,ij->i", normals, to_view) < 0
+    out = normals.copy()
+    out[flip] = -out[flip]
+    return out
+
+
+def estimate_normals(
+    points_cam_m: np.ndarray,
+    radius_m: float,
+    max_nn: int,
+    viewpoint_m: np.ndarray = _CAMERA_ORIGIN,
+) -> np.ndarray:
+    """Unit normals (N, 3) float32 of camera-frame points (N, 3), metres, by Open3D.
+
+    PCA over the neighbours found by a hybrid search (at most ``max_nn`` within
+    ``radius_m``), oriented toward ``viewpoint_m`` (default: the camera origin).
+    Points without enough neighbours get the unit direction toward the viewpoint.
+    """
+    num = points_cam_m.shape[0]
+    if num == 0:
+        return np.zeros((0, 3), dtype=np.float32)
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points_cam_m.astype(np.float64)))
+    cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=radius_m, max_nn=max_nn))
+    normals = np.asarray(cloud.normals)
+    norm = np.linalg.norm(normals, axis=1)
+    bad = ~np.isfinite(norm) | (norm < 0.5)
+    if np.any(bad):
+        to_view = np.asarray(viewpoint_m) - points_cam_m[bad]
+        normals[bad] = to_view / np.maximum(np.linalg.norm(to_view, axis=1, keepdims=True), 1e-12)
+    return orient_toward(normals, points_cam_m.astype(np.float64), viewpoint_m).astype(np.float32)
+
+
+def plane_fit_normals(
+    points_m: np.ndarray,
+    query_m: np.ndarray,
+    radius_m: float,
+    max_nn: int,
+    *,
+    tree: cKDTree | None = None,
+    viewpoint_m: np.ndarray = _CAMERA_ORIGIN,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Normals at query points (M, 3) from a plane fit to their neighbours in ``points_m``.
+
+    The neighbours are the ``max_nn`` nearest within ``radius_m``; the normal is the
+    eigenvector of the smallest eigenvalue of their covariance, oriented toward
+    ``viewpoint_m``. Returns (normals (M, 3) float32, neighbour counts (M,) int64);
+    where fewer than ``MIN_PLANE_FIT_NEIGHBORS`` neighbours exist the normal is the
+    direction toward the viewpoint.
+    """
+    query = np.asarray(query_m, dtype=np.float64).reshape(-1, 3)
+    if query.shape[0] == 0:
+        return np.zeros((0, 3), np.float32), np.zeros(0, np.int64)
+    tree = tree if tree is not None else cKDTree(points_m)
+    k = min(max_nn, tree.n)
+    dist, idx = tree.query(query, k=k, distance_upper_bound=radius_m, workers=-1)
+    dist = dist.reshape(len(query), k)
+    idx = idx.reshape(len(query), k)
+    valid = np.isfinite(dist)
+    counts = valid.sum(axis=1)
+    neigh = np.asarray(tree.data)[np.where(valid, idx, 0)]
+    weights = valid[..., None].astype(np.float64)
+    centroid = (neigh * weights).sum(axis=1) / np.maximum(counts, 1)[:, None]
+    centred = (neigh - centroid[:, None]) * weights
+    cov = np.einsum("mki,mkj->mij", centred, centred)
+    _, vecs = np.linalg.eigh(cov)
+    normals = vecs[:, :, 0]
+    few = counts < MIN_PLANE_FIT_NEIGHBORS
+    if np.any(few):
+        to_view = np.asarray(viewpoint_m) - query[few]
+        normals[few] = to_view / np.maximum(np.linalg.norm(to_view, axis=1, keepdims=True), 1e-12)
+    return orient_toward(normals, query, viewpoint_m).astype(np.float32), counts.astype(np.int64)

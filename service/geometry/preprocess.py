@@ -1,0 +1,234 @@
+"""THE preprocessing pipeline shared by serving and by the training data engine.
+
+depth image -> back-projection (valid readings in the depth range, pixel mask) ->
+camera_to_base -> workspace box -> voxel downsampling -> outlier removal -> normals
+(oriented toward the camera) -> ``Cloud``. A model's manifest carries the
+``PreprocessParams`` it was trained with (``to_dict``/``from_dict``) so the service
+prepares its input exactly as the trainer did.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass, fields
+from typing import Any
+
+import numpy as np
+
+from service.errors import InvalidFieldError
+from service.geometry.camera import CameraIntrinsics, backproject, check_image_shape
+from service.geometry.cloud import (
+    box_mask,
+    depth_range_mask,
+    radius_outlier_mask,
+    statistical_outlier_mask,
+    voxel_downsample,
+)
+from service.geometry.normals import estimate_normals
+from service.geometry.sampling import fps_with_padding
+from service.geometry.transform import (
+    is_identity,
+    transform_directions,
+    transform_points,
+    validate_rigid,
+)
+
+OUTLIER_METHODS = ("statistical", "radius", "none")
+
+
+@dataclass(frozen=True)
+class PreprocessParams:
+    """Every knob of the pipeline; SI units (metres)."""
+
+    #: [near, far] along the optical axis; readings outside are dropped.
+    depth_range_m: tuple[float, float] = (0.1, 3.0)
+    #: Voxel edge of the downsampling grid (camera frame); 0 disables it.
+    voxel_size_m: float = 0.005
+    #: "statistical", "radius" or "none".
+    outlier_method: str = "statistical"
+    outlier_num_neighbors: int = 12
+    outlier_std_ratio: float = 3.0
+    outlier_radius_m: float = 0.015
+    outlier_min_neighbors: int = 3
+    #: Normal estimation: hybrid search radius and neighbour cap.
+    normal_radius_m: float = 0.015
+    normal_max_nn: int = 30
+    #: Points given to the learned network (FPS order).
+    num_points: int = 2048
+
+    def __post_init__(self) -> None:
+        near, far = (float(v) for v in self.depth_range_m)
+        object.__setattr__(self, "depth_range_m", (near, far))
+        if not 0.0 <= near < far:
+            raise ValueError(f"depth_range_m must be 0 <= near < far, got {self.depth_range_m}")
+        if self.outlier_method not in OUTLIER_METHODS:
+            raise ValueError(f"outlier_method must be one of {OUTLIER_METHODS}")
+        if self.voxel_size_m < 0 or self.normal_radius_m <= 0 or self.num_points <= 0:
+            raise ValueError("voxel_size_m >= 0, normal_radius_m > 0 and num_points > 0 needed")
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready dict (tuples become lists)."""
+        out = asdict(self)
+        out["depth_range_m"] = list(self.depth_range_m)
+        return out
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> PreprocessParams:
+        """Inverse of ``to_dict``; unknown keys are an error (a typo must not pass)."""
+        known = {f.name for f in fields(cls)}
+        unknown = set(data) - known
+        if unknown:
+            raise ValueError(f"unknown preprocess parameters: {sorted(unknown)}")
+        kwargs = dict(data)
+        if "depth_range_m" in kwargs:
+            kwargs["depth_range_m"] = tuple(kwargs["depth_range_m"])
+        return cls(**kwargs)
+
+
+@dataclass
+class Cloud:
+    """A preprocessed observation. Per-point arrays are (N, .) and aligned row by row.
+
+    ``points_*_m`` float32 metres; ``normals_*`` float32 unit, outward (toward the
+    camera); ``pixels_uv`` float32 (u, v) of each point in the input image. ``frame``
+    is "camera" when ``T_base_cam`` is the identity (no extrinsics given), else "base".
+    ``depth_m`` and ``valid_mask`` keep the full-resolution observation (every reading
+    in the depth range, before ROI, workspace and downsampling) for consumers that need
+    the dense surface, e.g. the analytic suction scorer.
+    """
+
+    points_cam_m: np.ndarray
+    points_base_m: np.ndarray
+    normals_cam: np.ndarray
+    normals_base: np.ndarray
+    pixels_uv: np.ndarray
+    T_base_cam: np.ndarray
+    frame: str
+    intrinsics: CameraIntrinsics | None = None
+    depth_m: np.ndarray | None = None
+    valid_mask: np.ndarray | None = None
+    num_valid_pixels: int = 0
+
+    def __len__(self) -> int:
+        return int(self.points_cam_m.shape[0])
+
+    def select(self, indices: np.ndarray) -> Cloud:
+        """A cloud of the given rows (index array or bool mask), same frame and image."""
+        return Cloud(
+            points_cam_m=self.points_cam_m[indices],
+            points_base_m=self.points_base_m[indices],
+            normals_cam=self.normals_cam[indices],
+            normals_base=self.normals_base[indices],
+            pixels_uv=self.pixels_uv[indices],
+            T_base_cam=self.T_base_cam,
+            frame=self.frame,
+            intrinsics=self.intrinsics,
+            depth_m=self.depth_m,
+            valid_mask=self.valid_mask,
+            num_valid_pixels=self.num_valid_pixels,
+        )
+
+
+def _elapsed_ms(start: float) -> float:
+    return (time.perf_counter() - start) * 1e3
+
+
+def preprocess(
+    depth_m: np.ndarray,
+    intrinsics: CameraIntrinsics,
+    T_base_cam: np.ndarray,
+    params: PreprocessParams,
+    *,
+    mask: np.ndarray | None = None,
+    workspace: tuple[np.ndarray, np.ndarray] | None = None,
+    depth_range: tuple[float, float] | None = None,
+    timings: dict[str, float] | None = None,
+) -> Cloud:
+    """Depth image -> ``Cloud`` (see module docstring).
+
+    Args:
+        depth_m: (H, W) float depth along the optical axis, metres; 0/NaN/inf = none.
+        intrinsics: must match the image size.
+        T_base_cam: (4, 4) rigid camera-to-base transform (validated here).
+        params: the pipeline's knobs.
+        mask: (H, W) bool ROI, True = may be grasped.
+        workspace: (min, max) box in the base frame, metres.
+        depth_range: overrides ``params.depth_range_m`` for this call.
+        timings: if given, receives milliseconds under "backproject", "preprocess" and
+            "normals".
+
+    An empty result (no valid pixel, empty ROI) is a ``Cloud`` of zero points, not an
+    error; malformed inputs raise ``InvalidFieldError``.
+    """
+    timings = timings if timings is not None else {}
+    start = time.perf_counter()
+    T = validate_rigid(T_base_cam)
+    depth_m = np.asarray(depth_m)
+    check_image_shape(depth_m, intrinsics)
+    if depth_m.dtype != np.float32:
+        depth_m = depth_m.astype(np.float32)
+    near, far = depth_range if depth_range is not None else params.depth_range_m
+    valid = depth_range_mask(depth_m, near, far)
+    num_valid = int(valid.sum())
+    pick = valid
+    if mask is not None:
+        mask = np.asarray(mask)
+        check_image_shape(mask, intrinsics, what="mask")
+        pick = valid & mask.astype(bool)
+    points_cam, pixels_uv = backproject(depth_m, intrinsics, mask=pick)
+    timings["backproject"] = _elapsed_ms(start)
+
+    start = time.perf_counter()
+    points_base = transform_points(T, points_cam)
+    if workspace is not None:
+        lo, hi = (np.asarray(b, dtype=np.float64).reshape(3) for b in workspace)
+        if np.any(lo >= hi):
+            raise InvalidFieldError("min must be below max on every axis", field="workspace")
+        inside = box_mask(points_base, lo, hi)
+        points_cam, points_base = points_cam[inside], points_base[inside]
+        pixels_uv = pixels_uv[inside]
+    keep = voxel_downsample(points_cam, params.voxel_size_m)
+    points_cam, points_base, pixels_uv = points_cam[keep], points_base[keep], pixels_uv[keep]
+    if params.outlier_method == "statistical":
+        inlier = statistical_outlier_mask(
+            points_cam, params.outlier_num_neighbors, params.outlier_std_ratio
+        )
+    elif params.outlier_method == "radius":
+        inlier = radius_outlier_mask(
+            points_cam, params.outlier_radius_m, params.outlier_min_neighbors
+        )
+    else:
+        inlier = np.ones(len(points_cam), dtype=bool)
+    points_cam, points_base, pixels_uv = points_cam[inlier], points_base[inlier], pixels_uv[inlier]
+    timings["preprocess"] = _elapsed_ms(start)
+
+    start = time.perf_counter()
+    normals_cam = estimate_normals(points_cam, params.normal_radius_m, params.normal_max_nn)
+    normals_base = transform_directions(T, normals_cam)
+    timings["normals"] = _elapsed_ms(start)
+
+    return Cloud(
+        points_cam_m=points_cam.astype(np.float32, copy=False),
+        points_base_m=points_base.astype(np.float32, copy=False),
+        normals_cam=normals_cam,
+        normals_base=normals_base.astype(np.float32, copy=False),
+        pixels_uv=pixels_uv,
+        T_base_cam=T,
+        frame="camera" if is_identity(T) else "base",
+        intrinsics=intrinsics,
+        depth_m=depth_m,
+        valid_mask=valid,
+        num_valid_pixels=num_valid,
+    )
+
+
+def sample_network_input(
+    cloud: Cloud, num_points: int, rng: np.random.Generator | None = None
+) -> np.ndarray:
+    """``num_points`` indices into ``cloud`` in FPS order (start drawn from ``rng``).
+
+    With fewer points than ``num_points`` the FPS order of all points is repeated
+    cyclically (every prefix up to the cloud size is still an FPS prefix). An empty
+    cloud gives an empty array.
+    """
+    return fps_with_padding(cloud.points_cam_m, num_points, rng)

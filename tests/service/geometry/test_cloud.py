@@ -1,0 +1,66 @@
+"""Point-cloud filters."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from service.geometry.cloud import (
+    box_mask,
+    depth_range_mask,
+    radius_outlier_mask,
+    statistical_outlier_mask,
+    voxel_downsample,
+)
+
+
+def plane_grid(n: int = 40, spacing: float = 0.002) -> np.ndarray:
+    g = np.arange(n) * spacing
+    x, y = np.meshgrid(g, g)
+    return np.stack([x.ravel(), y.ravel(), np.full(x.size, 0.5)], axis=1).astype(np.float32)
+
+
+def test_voxel_downsample_keeps_the_real_point_nearest_each_voxel_centre() -> None:
+    rng = np.random.default_rng(0)
+    points = rng.uniform(0, 0.05, size=(3000, 3)).astype(np.float32)
+    voxel = 0.01
+    keep = voxel_downsample(points, voxel)
+    cells = np.floor(points.astype(np.float64) / voxel).astype(int)
+    occupied = {tuple(c) for c in cells}
+    assert len(keep) == len(occupied)
+    assert np.all(np.diff(keep) > 0)
+    kept_cells = {tuple(c) for c in cells[keep]}
+    assert kept_cells == occupied
+    dist = np.linalg.norm(points / voxel - cells - 0.5, axis=1)
+    for idx in keep[:50]:
+        same = np.all(cells == cells[idx], axis=1)
+        assert dist[idx] <= dist[same].min() + 2e-3  # rank is quantised to 1/1023
+
+
+def test_voxel_size_zero_keeps_everything() -> None:
+    points = np.random.default_rng(1).normal(size=(10, 3))
+    np.testing.assert_array_equal(voxel_downsample(points, 0.0), np.arange(10))
+    assert voxel_downsample(np.zeros((0, 3)), 0.01).shape == (0,)
+
+
+def test_box_mask_is_inclusive_axis_aligned() -> None:
+    points = np.array([[0, 0, 0], [1, 1, 1], [0.5, 0.5, 1.01], [-0.1, 0.2, 0.2]])
+    np.testing.assert_array_equal(box_mask(points, np.zeros(3), np.ones(3)), [1, 1, 0, 0])
+
+
+def test_depth_range_mask_drops_invalid_and_out_of_range() -> None:
+    depth = np.array([[0.0, np.nan, np.inf, 0.05], [0.2, 1.0, 3.0, 3.5]], np.float32)
+    np.testing.assert_array_equal(
+        depth_range_mask(depth, 0.1, 3.0), [[0, 0, 0, 0], [1, 1, 1, 0]]
+    )
+
+
+def test_outlier_filters_drop_isolated_points_and_keep_the_surface() -> None:
+    surface = plane_grid()
+    stray = np.array([[0.3, 0.3, 0.9], [-0.2, 0.1, 0.4], [0.04, 0.04, 0.7]], np.float32)
+    points = np.concatenate([surface, stray])
+    for keep in (
+        statistical_outlier_mask(points, 12, 2.0),
+        radius_outlier_mask(points, 0.01, 3),
+    ):
+        assert not keep[-3:].any()
+        assert keep[: len(surface)].mean() > 0.95

@@ -1,0 +1,51 @@
+"""Normal estimation, oriented toward the camera."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from service.geometry.normals import estimate_normals, plane_fit_normals
+
+
+def tilted_plane(normal: np.ndarray, centre: np.ndarray, n: int = 30, spacing: float = 0.003):
+    normal = normal / np.linalg.norm(normal)
+    a = np.cross(normal, [1.0, 0, 0])
+    if np.linalg.norm(a) < 1e-6:
+        a = np.cross(normal, [0, 1.0, 0])
+    a /= np.linalg.norm(a)
+    b = np.cross(normal, a)
+    g = (np.arange(n) - n / 2) * spacing
+    s, t = np.meshgrid(g, g)
+    return (centre + s.reshape(-1, 1) * a + t.reshape(-1, 1) * b).astype(np.float32), normal
+
+
+def test_open3d_normals_of_a_plane_point_toward_the_camera() -> None:
+    centre = np.array([0.1, -0.05, 0.8])
+    # Normal given pointing away from the camera: the estimate must flip it.
+    points, normal = tilted_plane(np.array([0.2, 0.1, 1.0]), centre)
+    normals = estimate_normals(points, radius_m=0.01, max_nn=30)
+    assert normals.dtype == np.float32 and normals.shape == points.shape
+    np.testing.assert_allclose(normals, np.broadcast_to(-normal, normals.shape), atol=1e-4)
+
+
+def test_plane_fit_normals_match_open3d_on_a_sphere() -> None:
+    rng = np.random.default_rng(0)
+    d = rng.normal(size=(4000, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    d = d[d[:, 2] < -0.3]  # the cap facing a camera at the origin
+    centre = np.array([0.0, 0.0, 0.6])
+    points = (centre + 0.05 * d).astype(np.float32)
+    query = points[:20]
+    fitted, counts = plane_fit_normals(points, query, radius_m=0.01, max_nn=30)
+    assert np.all(counts >= 3)
+    cos = np.sum(fitted * d[:20], axis=1)
+    assert np.all(cos > 0.99)
+    full = estimate_normals(points, radius_m=0.01, max_nn=30)
+    assert np.all(np.sum(full[:20] * d[:20], axis=1) > 0.99)
+
+
+def test_plane_fit_without_neighbours_falls_back_to_the_view_direction() -> None:
+    points = np.array([[0.0, 0.0, 1.0]], np.float32)
+    normals, counts = plane_fit_normals(points, np.array([[0.5, 0.0, 1.0]]), 0.01, 10)
+    assert counts[0] == 0
+    np.testing.assert_allclose(normals[0], -np.array([0.5, 0, 1]) / np.sqrt(1.25), rtol=1e-5)
