@@ -33,7 +33,9 @@ HEADER = (
 )
 
 
-def runtime_requirements(pyproject: Path = PYPROJECT, extra: str = RUNTIME_EXTRA) -> list[Requirement]:
+def runtime_requirements(
+    pyproject: Path = PYPROJECT, extra: str = RUNTIME_EXTRA
+) -> list[Requirement]:
     """Direct requirements of ``pip install .[extra]``, read from ``pyproject.toml``."""
     project = tomllib.loads(pyproject.read_text(encoding="utf-8"))["project"]
     own_name = canonicalize_name(project["name"])
@@ -113,7 +115,10 @@ def main(argv: list[str] | None = None) -> int:
     if args.check:
         current = CONSTRAINTS.read_text(encoding="utf-8") if CONSTRAINTS.exists() else ""
         if current != expected:
-            print(f"{CONSTRAINTS.name} is stale; run: python docker/pin_constraints.py", file=sys.stderr)
+            print(
+                f"{CONSTRAINTS.name} is stale; run: python docker/pin_constraints.py",
+                file=sys.stderr,
+            )
             return 1
         return 0
     CONSTRAINTS.write_text(expected, encoding="utf-8")

@@ -1,0 +1,44 @@
+"""Shared fixtures of the operations tests: the repository root and its helper scripts.
+
+The helpers (``tests/ops/_dockerfile.py``, ``docker/pin_constraints.py``) are not
+importable packages under pytest's importlib mode, so they are loaded from their
+files once per session.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import sys
+from pathlib import Path
+from types import ModuleType
+
+import pytest
+
+REPO_ROOT = Path(__file__).resolve().parents[2]
+
+
+def load_module(name: str, path: Path) -> ModuleType:
+    """Import ``path`` as module ``name`` (registered, so dataclasses resolve their types)."""
+    if name in sys.modules:
+        return sys.modules[name]
+    spec = importlib.util.spec_from_file_location(name, path)
+    assert spec is not None and spec.loader is not None, path
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.fixture(scope="session")
+def repo_root() -> Path:
+    return REPO_ROOT
+
+
+@pytest.fixture(scope="session")
+def dockerfile_tools() -> ModuleType:
+    return load_module("ops_dockerfile", Path(__file__).with_name("_dockerfile.py"))
+
+
+@pytest.fixture(scope="session")
+def pin_constraints() -> ModuleType:
+    return load_module("ops_pin_constraints", REPO_ROOT / "docker" / "pin_constraints.py")
