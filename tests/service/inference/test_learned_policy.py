@@ -1,0 +1,82 @@
+"""The learned policy on preprocessed clouds: FPS input, deduplicated sampler picks."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from service.geometry.camera import CameraIntrinsics
+from service.geometry.preprocess import preprocess
+from service.geometry.synthetic import box_and_cylinder_scene, look_at, render_depth
+from service.inference.manifest import load_bundle
+from service.policies.learned import LearnedPolicy, unique_best
+
+SMALL_POINTS = 256
+#: A VGA camera 60 cm above the table, looking down at the test scene.
+INTRINSICS = CameraIntrinsics(fx=600.0, fy=600.0, cx=319.5, cy=239.5, width=640, height=480)
+EYE_M = (0.05, -0.35, 0.6)
+
+
+@pytest.fixture(scope="module")
+def policy(bundle_dir):
+    return LearnedPolicy(load_bundle(bundle_dir))
+
+
+@pytest.fixture(scope="module")
+def scene_cloud(policy):
+    T_base_cam = look_at(np.array(EYE_M), np.zeros(3))
+    depth_m = render_depth(box_and_cylinder_scene(), INTRINSICS, T_base_cam)
+    return preprocess(depth_m, INTRINSICS, T_base_cam, policy.preprocess_params)
+
+
+def test_unique_best_keeps_highest_score_of_each_index():
+    idx, scores = unique_best(np.array([4, 2, 4, 7, 2]), np.array([0.1, 0.5, 0.9, 0.5, 0.2]))
+    assert idx.tolist() == [4, 2, 7]
+    np.testing.assert_allclose(scores, [0.9, 0.5, 0.5])
+
+
+def test_policy_reads_preprocessing_from_the_manifest(policy, bundle_dir):
+    assert policy.preprocess_params.voxel_size_m == 0.006
+    assert policy.preprocess_params.num_points == SMALL_POINTS
+    assert policy.identity.sha256 == policy.bundle.manifest.sha256
+
+
+def test_candidates_are_unique_rows_of_the_cloud_best_first(policy, scene_cloud):
+    timings: dict[str, float] = {}
+    result = policy.candidates(scene_cloud, timings)
+    assert len(scene_cloud) > SMALL_POINTS
+    assert result.num_points == SMALL_POINTS
+    assert 0 < result.indices.size <= policy.bundle.manifest.num_samples
+    assert np.unique(result.indices).size == result.indices.size
+    assert np.all((result.indices >= 0) & (result.indices < len(scene_cloud)))
+    assert np.all(np.diff(result.scores) <= 0)
+    assert np.all((result.scores >= 0) & (result.scores <= 1))
+    assert set(timings) == {"sample", "inference"}
+
+
+def test_candidates_match_running_the_network_directly(policy, scene_cloud):
+    from service.geometry.preprocess import sample_network_input
+
+    rows = sample_network_input(scene_cloud, SMALL_POINTS)
+    out = policy.bundle.session.run(scene_cloud.points_base_m[rows], scene_cloud.normals_base[rows])
+    result = policy.candidates(scene_cloud)
+    assert set(result.indices.tolist()) == set(rows[out.sample_indices].tolist())
+
+
+def test_same_frame_gives_the_same_candidates(policy, scene_cloud):
+    first = policy.candidates(scene_cloud)
+    again = policy.candidates(scene_cloud)
+    np.testing.assert_array_equal(first.indices, again.indices)
+
+
+def test_small_cloud_is_padded_and_picks_stay_unique(policy, scene_cloud):
+    small = scene_cloud.select(np.arange(40))
+    result = policy.candidates(small)
+    assert result.num_points == 40
+    assert np.unique(result.indices).size == result.indices.size
+    assert np.all(result.indices < 40)
+
+
+def test_empty_cloud_gives_no_candidates(policy, scene_cloud):
+    result = policy.candidates(scene_cloud.select(np.zeros(len(scene_cloud), dtype=bool)))
+    assert result.indices.size == 0 and result.num_points == 0
