@@ -163,7 +163,8 @@ def test_request_carries_every_option_in_the_wire_layout():
 
 
 def test_unset_options_are_left_out_for_the_server_defaults():
-    body = json.loads(_core.serialize_request(_core.build_predict_request(_depth_u16(), INTRINSICS)))
+    request = _core.build_predict_request(_depth_u16(), INTRINSICS)
+    body = json.loads(_core.serialize_request(request))
     for name in ("policy", "model", "mask", "workspace", "depth_range", "min_separation",
                  "max_approach_angle_deg", "approach_axis", "cup_radius"):
         assert name not in body
@@ -309,7 +310,8 @@ def test_error_carries_retry_after():
 
 
 def test_timeouts_become_api_timeout_errors():
-    assert isinstance(_core.connection_error(httpx.ReadTimeout("slow"), "u"), errors.APITimeoutError)
+    timeout = _core.connection_error(httpx.ReadTimeout("slow"), "u")
+    assert isinstance(timeout, errors.APITimeoutError)
     other = _core.connection_error(httpx.ConnectError("refused"), "http://svc")
     assert type(other) is errors.APIConnectionError and "http://svc" in str(other)
 

@@ -12,8 +12,8 @@ from _client_fakes import FakeGraspServer, error_json, intrinsics_for, predict_j
 from clients import (
     APIConnectionError,
     APITimeoutError,
-    AuthenticationError,
     AsyncGraspClient,
+    AuthenticationError,
     GraspClient,
     RetryPolicy,
     ServerError,
@@ -120,9 +120,9 @@ def test_persistent_connection_error_raises_api_connection_error():
 
 def test_timeout_raises_api_timeout_error():
     handler = Scripted(httpx.ReadTimeout("slow"))
-    with _sync(handler, [], retry=RetryPolicy(max_attempts=1)) as client:
-        with pytest.raises(APITimeoutError):
-            client.predict(DEPTH, INTRINSICS)
+    client = _sync(handler, [], retry=RetryPolicy(max_attempts=1))
+    with client, pytest.raises(APITimeoutError):
+        client.predict(DEPTH, INTRINSICS)
 
 
 def test_api_key_and_request_id_are_sent_and_echoed():
