@@ -1,0 +1,1 @@
+"""Suction grasp quality models."""

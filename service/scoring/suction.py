@@ -1,0 +1,407 @@
+"""Vectorised suction model: seal, wrench, collision, quality (METHOD.md §7).
+
+One implementation for two users: the analytic policy scores candidates on the
+observed cloud, the dataset labeller scores dense samples of true meshes. Both hand in
+a *surface* (anything with ``neighbourhoods`` and ``sample_spacing_m``, e.g.
+``SurfaceIndex`` over points or ``DepthSurface`` over a depth image) and batches of
+contacts; every step is a batched numpy operation over all (candidate, point) pairs.
+
+The suction frame of a candidate has its origin at the contact and z' = -approach
+(pointing out of the surface, into the cup); rho is the distance from the z' axis.
+
+- Seal (SuctionNet-1Billion): a cup of radius r. Any point with rho < r higher than
+  ``intrusion_m`` (z' > 5 mm) fails the seal at once. Ring points have |rho - r| < band
+  (1 mm); the ring is cut into 72 angular bins, each bin's vertex sits at its ideal
+  position on the circle at height h = max z' of its points, and every bin needs a
+  point. deform = min over ring edges of ideal / real edge length; fit =
+  exp(-1e5 * Var(h)); seal = fit * deform.
+- Wrench: a unit mass at the centre of mass, gravity g = 9.8 along the given gravity
+  direction; torque about the contact, rotated into the suction frame (directions
+  only, no translation); the bending torque is the larger of its components about x'
+  and y'; wrench = 1 - min(max|tau| / (k * r * pi), 1), k = 15.6.
+- Collision: the cup body, a cylinder of radius r from 1 cm to 10 cm behind the
+  contact along -approach, must contain no point of the obstacles.
+- quality = seal * wrench * (1 - collision).
+
+On a sampled surface (a depth image) the ring is only as dense as the samples. The
+surface reports its sample spacing; where that exceeds the ring's bin size the band is
+widened to cover one sample and runs of empty bins shorter than the spacing are filled
+by interpolation around the ring (a gap longer than the spacing is a real hole, and
+fails). A surface with no reported spacing (dense mesh samples) gets the model exactly
+as stated: 1 mm band, every bin needs a point.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from service.geometry.camera import CameraIntrinsics, pixel_rays, project
+from service.types import DEFAULT_CUP_RADIUS_M
+
+
+@dataclass(frozen=True)
+class SuctionModelParams:
+    """Constants of the suction model (METHOD.md §7); metres, seconds, kilograms."""
+
+    num_bins: int = 72
+    ring_band_m: float = 0.001
+    intrusion_m: float = 0.005
+    fit_coefficient: float = 1.0e5
+    wrench_k: float = 15.6
+    gravity_m_s2: float = 9.8
+    mass_kg: float = 1.0
+    collision_near_m: float = 0.01
+    collision_far_m: float = 0.10
+    #: Points with |z'| above this multiple of the cup radius take no part in the seal
+    #: (higher ones are the collision check's, lower ones are another surface).
+    seal_height_window: float = 1.0
+    #: Where the surface reports a spacing: band half-width >= this times the spacing,
+    #: and empty-bin runs up to this times the spacing (as arc length) are bridged.
+    spacing_band_factor: float = 0.75
+    spacing_gap_factor: float = 1.5
+
+
+class Surface(Protocol):
+    """What the seal and collision checks need of a surface."""
+
+    def neighbourhoods(
+        self, centres_m: np.ndarray, radius_m: float
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """All points within ``radius_m`` of each centre (M, 3), as flat pairs:
+        (owner (K,) int64 index of the centre, points (K, 3) float), same frame."""
+        ...
+
+    def sample_spacing_m(self, centres_m: np.ndarray, radius_m: float) -> np.ndarray | None:
+        """Typical distance between the samples a ``radius_m`` query around each centre
+        (M, 3) returns, (M,) metres; None for a surface sampled densely enough for the
+        model as stated."""
+        ...
+
+
+class SurfaceIndex:
+    """A point set (dense mesh samples, or any cloud) behind a KD-tree."""
+
+    def __init__(self, points_m: np.ndarray, spacing_m: float | None = None) -> None:
+        self.points_m = np.ascontiguousarray(points_m, dtype=np.float64).reshape(-1, 3)
+        self.tree = cKDTree(self.points_m)
+        self._spacing_m = spacing_m
+
+    def __len__(self) -> int:
+        return int(self.points_m.shape[0])
+
+    def neighbourhoods(
+        self, centres_m: np.ndarray, radius_m: float
+    ) -> tuple[np.ndarray, np.ndarray]:
+        centres = np.asarray(centres_m, dtype=np.float64).reshape(-1, 3)
+        if len(self) == 0 or len(centres) == 0:
+            return np.zeros(0, np.int64), np.zeros((0, 3))
+        lists = self.tree.query_ball_point(centres, r=radius_m, workers=-1, return_sorted=False)
+        counts = np.fromiter((len(x) for x in lists), dtype=np.int64, count=len(lists))
+        if counts.sum() == 0:
+            return np.zeros(0, np.int64), np.zeros((0, 3))
+        flat = np.concatenate([np.asarray(x, dtype=np.int64) for x in lists if len(x)])
+        owner = np.repeat(np.arange(len(centres), dtype=np.int64), counts)
+        return owner, self.points_m[flat]
+
+    def sample_spacing_m(self, centres_m: np.ndarray, radius_m: float) -> np.ndarray | None:
+        if self._spacing_m is None:
+            return None
+        return np.full(len(centres_m), self._spacing_m)
+
+
+#: Half-width (in samples) of the image window DepthSurface gathers per centre; wider
+#: windows are strided so the cost per candidate stays bounded.
+DEPTH_WINDOW_SAMPLES = 16
+
+
+class DepthSurface:
+    """The observed surface of a depth image, queried through the image grid.
+
+    A 3-D ball around a visible point projects inside a pixel window of half-size
+    radius * f / (z - radius), so the ball query gathers that window (strided when
+    large) instead of building a KD-tree over every reading. Camera frame, metres.
+    """
+
+    def __init__(
+        self,
+        depth_m: np.ndarray,
+        intrinsics: CameraIntrinsics,
+        valid_mask: np.ndarray | None = None,
+    ) -> None:
+        depth = np.asarray(depth_m, dtype=np.float32)
+        if valid_mask is None:
+            with np.errstate(invalid="ignore"):
+                valid_mask = np.isfinite(depth) & (depth > 0)
+        self.depth_m = np.where(valid_mask, depth, np.nan).astype(np.float32)
+        self.intrinsics = intrinsics
+        self.rays = pixel_rays(intrinsics)
+        self._focal = min(intrinsics.fx, intrinsics.fy)
+        n = DEPTH_WINDOW_SAMPLES
+        dv, du = np.mgrid[-n : n + 1, -n : n + 1]
+        disc = du * du + dv * dv <= (n + 1) ** 2
+        self._offsets = np.stack([du[disc], dv[disc]], axis=1)  # (P, 2)
+
+    def _strides(self, centres: np.ndarray, radius_m: float) -> np.ndarray:
+        z = np.maximum(centres[:, 2] - radius_m, 1e-3)
+        half = np.ceil(radius_m * self._focal / z)
+        return np.maximum(1, np.ceil(half / DEPTH_WINDOW_SAMPLES)).astype(np.int64)
+
+    def neighbourhoods(
+        self, centres_m: np.ndarray, radius_m: float
+    ) -> tuple[np.ndarray, np.ndarray]:
+        centres = np.asarray(centres_m, dtype=np.float64).reshape(-1, 3)
+        if len(centres) == 0:
+            return np.zeros(0, np.int64), np.zeros((0, 3), np.float32)
+        uv = np.rint(project(centres, self.intrinsics))
+        ok = np.all(np.isfinite(uv), axis=1)
+        # A centre behind the camera gets a window far off the image: no neighbours.
+        uv = np.where(ok[:, None], uv, -(10**9)).astype(np.int64)
+        stride = self._strides(centres, radius_m)
+        cols = uv[:, None, 0] + self._offsets[None, :, 0] * stride[:, None]
+        rows = uv[:, None, 1] + self._offsets[None, :, 1] * stride[:, None]
+        height, width = self.depth_m.shape
+        inside = (cols >= 0) & (cols < width) & (rows >= 0) & (rows < height)
+        owner, slot = np.nonzero(inside)
+        r, c = rows[owner, slot], cols[owner, slot]
+        z = self.depth_m[r, c]
+        points = self.rays[r, c] * z[:, None]
+        keep = np.isfinite(z)
+        d = points[keep] - centres[owner[keep]].astype(np.float32)
+        near = np.einsum("ij,ij->i", d, d) <= radius_m * radius_m
+        return owner[keep][near], points[keep][near]
+
+    def sample_spacing_m(self, centres_m: np.ndarray, radius_m: float) -> np.ndarray | None:
+        # One pixel at depth z spans z / f; strided windows sample every stride-th pixel.
+        centres = np.asarray(centres_m, dtype=np.float64).reshape(-1, 3)
+        return centres[:, 2] / self._focal * self._strides(centres, radius_m)
+
+
+@dataclass(frozen=True)
+class SuctionScores:
+    """Per-candidate scores, each (M,) float64 in [0, 1] (collision: 1.0 = collides)."""
+
+    seal: np.ndarray
+    wrench: np.ndarray
+    collision: np.ndarray
+    quality: np.ndarray
+
+
+def suction_frames(approaches: np.ndarray) -> np.ndarray:
+    """(M, 3, 3) rows x', y', z' of each suction frame; z' = -approach (unit)."""
+    z = -np.asarray(approaches, dtype=np.float64).reshape(-1, 3)
+    z /= np.maximum(np.linalg.norm(z, axis=1, keepdims=True), 1e-12)
+    ref = np.zeros_like(z)
+    use_y = np.abs(z[:, 0]) > 0.9
+    ref[~use_y, 0] = 1.0
+    ref[use_y, 1] = 1.0
+    x = ref - np.sum(ref * z, axis=1, keepdims=True) * z
+    x /= np.linalg.norm(x, axis=1, keepdims=True)
+    y = np.cross(z, x)
+    return np.stack([x, y, z], axis=1)
+
+
+def _fill_ring_gaps(heights: np.ndarray, max_gap: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Bridge runs of empty (NaN) bins no longer than ``max_gap`` (M,) by linear
+    interpolation around the ring. Returns (filled heights (M, B), ok (M,))."""
+    num, bins = heights.shape
+    valid = np.isfinite(heights)
+    any_valid = valid.any(axis=1)
+    tiled_valid = np.tile(valid, 3)
+    tiled_h = np.tile(np.where(valid, heights, 0.0), 3)
+    pos = np.arange(3 * bins)
+    prev = np.maximum.accumulate(np.where(tiled_valid, pos, -1), axis=1)
+    nxt = np.minimum.accumulate(np.where(tiled_valid, pos, 3 * bins)[:, ::-1], axis=1)[:, ::-1]
+    mid = slice(bins, 2 * bins)
+    p, q = prev[:, mid], nxt[:, mid]
+    gap = np.where(valid, 0, q - p - 1)
+    ok = any_valid & (gap.max(axis=1, initial=0) <= max_gap)
+    p_c = np.clip(p, 0, 3 * bins - 1)
+    q_c = np.clip(q, 0, 3 * bins - 1)
+    rows = np.arange(num)[:, None]
+    hp, hq = tiled_h[rows, p_c], tiled_h[rows, q_c]
+    j = pos[mid][None, :]
+    frac = np.where(q > p, (j - p) / np.maximum(q - p, 1), 0.0)
+    filled = np.where(valid, heights, hp + (hq - hp) * frac)
+    return filled, ok
+
+
+def seal_scores(
+    surface: Surface,
+    contacts_m: np.ndarray,
+    approaches: np.ndarray,
+    cup_radius_m: float = DEFAULT_CUP_RADIUS_M,
+    params: SuctionModelParams = SuctionModelParams(),
+    *,
+    frames: np.ndarray | None = None,
+) -> np.ndarray:
+    """Seal score (M,) in [0, 1] of suction cups at ``contacts_m`` (M, 3) travelling
+    along ``approaches`` (M, 3, unit), on ``surface`` (same frame, metres)."""
+    contacts = np.asarray(contacts_m, dtype=np.float64).reshape(-1, 3)
+    num = len(contacts)
+    if num == 0:
+        return np.zeros(0)
+    frames = suction_frames(approaches) if frames is None else frames
+    r = float(cup_radius_m)
+    bins = params.num_bins
+    height_window = params.seal_height_window * r
+    spacing = surface.sample_spacing_m(contacts, math.hypot(r + params.ring_band_m, height_window))
+    bin_arc = 2 * math.pi * r / bins
+    if spacing is None:
+        band = np.full(num, params.ring_band_m)
+        max_gap = np.zeros(num, dtype=np.int64)
+    else:
+        spacing = np.asarray(spacing, dtype=np.float64)
+        band = np.maximum(params.ring_band_m, params.spacing_band_factor * spacing)
+        max_gap = np.floor(params.spacing_gap_factor * spacing / bin_arc).astype(np.int64)
+    query_radius = math.hypot(r + float(band.max()), height_window)
+    owner, points = surface.neighbourhoods(contacts, query_radius)
+    d = np.asarray(points, dtype=np.float64) - contacts[owner]
+    local = np.einsum("kij,kj->ki", frames[owner], d)  # (K, 3) in x', y', z'
+    zp = local[:, 2]
+    rho = np.hypot(local[:, 0], local[:, 1])
+    in_window = np.abs(zp) <= height_window
+
+    intruded = np.zeros(num, dtype=bool)
+    hit = in_window & (rho < r) & (zp > params.intrusion_m)
+    intruded[owner[hit]] = True
+
+    ring = in_window & (np.abs(rho - r) < band[owner])
+    angle = np.arctan2(local[ring, 1], local[ring, 0])
+    bin_idx = np.floor((angle + math.pi) / (2 * math.pi) * bins).astype(np.int64) % bins
+    heights = np.full(num * bins, -np.inf)
+    np.maximum.at(heights, owner[ring] * bins + bin_idx, zp[ring])
+    heights = heights.reshape(num, bins)
+    heights[~np.isfinite(heights)] = np.nan
+    heights, ring_ok = _fill_ring_gaps(heights, max_gap)
+
+    chord = 2 * r * math.sin(math.pi / bins)
+    dh = np.diff(np.concatenate([heights, heights[:, :1]], axis=1), axis=1)
+    deform = chord / np.sqrt(chord * chord + np.max(dh * dh, axis=1))
+    fit = np.exp(-params.fit_coefficient * np.var(heights, axis=1))
+    seal = fit * deform
+    return np.where(ring_ok & ~intruded, seal, 0.0)
+
+
+def wrench_scores(
+    contacts_m: np.ndarray,
+    approaches: np.ndarray,
+    com_m: np.ndarray,
+    gravity: np.ndarray,
+    cup_radius_m: float = DEFAULT_CUP_RADIUS_M,
+    params: SuctionModelParams = SuctionModelParams(),
+    *,
+    frames: np.ndarray | None = None,
+) -> np.ndarray:
+    """Wrench score (M,) in [0, 1]: how well the cup resists the bending torque of a
+    unit mass at ``com_m`` (M, 3) under gravity along ``gravity`` (3,) (a direction in
+    the contacts' frame, e.g. base -z)."""
+    contacts = np.asarray(contacts_m, dtype=np.float64).reshape(-1, 3)
+    if len(contacts) == 0:
+        return np.zeros(0)
+    frames = suction_frames(approaches) if frames is None else frames
+    g = np.asarray(gravity, dtype=np.float64).reshape(3)
+    g = g / np.linalg.norm(g)
+    force = params.mass_kg * params.gravity_m_s2 * g
+    lever = np.asarray(com_m, dtype=np.float64).reshape(-1, 3) - contacts
+    torque = np.cross(lever, force)
+    local = np.einsum("mij,mj->mi", frames, torque)
+    bending = np.max(np.abs(local[:, :2]), axis=1)
+    limit = params.wrench_k * cup_radius_m * math.pi
+    return 1.0 - np.minimum(bending / limit, 1.0)
+
+
+def collision_mask(
+    obstacles: Surface,
+    contacts_m: np.ndarray,
+    approaches: np.ndarray,
+    cup_radius_m: float = DEFAULT_CUP_RADIUS_M,
+    params: SuctionModelParams = SuctionModelParams(),
+    *,
+    frames: np.ndarray | None = None,
+) -> np.ndarray:
+    """(M,) bool: the cup body (radius r, from ``collision_near_m`` to
+    ``collision_far_m`` behind the contact) contains a point of ``obstacles``."""
+    contacts = np.asarray(contacts_m, dtype=np.float64).reshape(-1, 3)
+    num = len(contacts)
+    if num == 0:
+        return np.zeros(0, dtype=bool)
+    frames = suction_frames(approaches) if frames is None else frames
+    near, far = params.collision_near_m, params.collision_far_m
+    centres = contacts + frames[:, 2] * (near + far) / 2
+    radius = math.hypot((far - near) / 2, cup_radius_m)
+    owner, points = obstacles.neighbourhoods(centres, radius)
+    d = np.asarray(points, dtype=np.float64) - contacts[owner]
+    local = np.einsum("kij,kj->ki", frames[owner], d)
+    inside = (
+        (local[:, 2] >= near)
+        & (local[:, 2] <= far)
+        & (local[:, 0] ** 2 + local[:, 1] ** 2 < cup_radius_m**2)
+    )
+    hit = np.zeros(num, dtype=bool)
+    hit[owner[inside]] = True
+    return hit
+
+
+#: Candidates scored per batch: bounds the memory of the (candidate, point) pairs.
+SCORE_CHUNK = 64
+
+
+def score_suction(
+    surface: Surface,
+    contacts_m: np.ndarray,
+    approaches: np.ndarray,
+    com_m: np.ndarray,
+    gravity: np.ndarray,
+    cup_radius_m: float = DEFAULT_CUP_RADIUS_M,
+    *,
+    obstacles: Surface | None = None,
+    params: SuctionModelParams = SuctionModelParams(),
+    chunk: int = SCORE_CHUNK,
+) -> SuctionScores:
+    """Seal, wrench, collision and quality of M suction candidates.
+
+    Args:
+        surface: the surface the cup seals on (dense mesh samples, or the observed depth).
+        contacts_m: (M, 3) contact points on the surface, metres.
+        approaches: (M, 3) unit directions the cup travels along (about -normal).
+        com_m: (M, 3) centre of mass of the object each contact would lift.
+        gravity: (3,) direction of gravity in the same frame (base: [0, 0, -1]).
+        cup_radius_m: suction cup radius r.
+        obstacles: what the cup body must not hit; defaults to ``surface``.
+        params: model constants.
+        chunk: candidates per batch.
+    """
+    contacts = np.asarray(contacts_m, dtype=np.float64).reshape(-1, 3)
+    approaches = np.asarray(approaches, dtype=np.float64).reshape(-1, 3)
+    com = np.asarray(com_m, dtype=np.float64).reshape(-1, 3)
+    obstacles = surface if obstacles is None else obstacles
+    seal, wrench, collision = [], [], []
+    for start in range(0, len(contacts), chunk):
+        part = slice(start, start + chunk)
+        frames = suction_frames(approaches[part])
+        seal.append(
+            seal_scores(
+                surface, contacts[part], approaches[part], cup_radius_m, params, frames=frames
+            )
+        )
+        wrench.append(
+            wrench_scores(
+                contacts[part], approaches[part], com[part], gravity, cup_radius_m, params,
+                frames=frames,
+            )
+        )
+        collision.append(
+            collision_mask(obstacles, contacts[part], approaches[part], cup_radius_m, params,
+                           frames=frames)
+        )
+    if not seal:
+        empty = np.zeros(0)
+        return SuctionScores(empty, empty, empty, empty)
+    seal_a, wrench_a = np.concatenate(seal), np.concatenate(wrench)
+    coll_a = np.concatenate(collision).astype(np.float64)
+    return SuctionScores(seal_a, wrench_a, coll_a, seal_a * wrench_a * (1.0 - coll_a))
