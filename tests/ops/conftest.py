@@ -42,3 +42,8 @@ def dockerfile_tools() -> ModuleType:
 @pytest.fixture(scope="session")
 def pin_constraints() -> ModuleType:
     return load_module("ops_pin_constraints", REPO_ROOT / "docker" / "pin_constraints.py")
+
+
+@pytest.fixture(scope="session")
+def load_benchmark() -> ModuleType:
+    return load_module("ops_load_benchmark", REPO_ROOT / "benchmarks" / "load.py")
