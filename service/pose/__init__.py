@@ -1,0 +1,1 @@
+"""Grasp poses and the ranking of grasp candidates."""
