@@ -38,11 +38,11 @@ LABEL_RGB: RGB = (255, 255, 255)
 #: Percentiles of the valid depth mapped to the ends of the palette (robust to outliers).
 DEPTH_PERCENTILES = (2.0, 98.0)
 #: Metres back along the approach where the arrow starts.
-ARROW_LENGTH_M = 0.05
+ARROW_LENGTH_M = 0.08
 #: Arrow head: length in pixels and half-angle.
 ARROW_HEAD_PX = 7.0
 ARROW_HEAD_HALF_ANGLE_RAD = math.radians(25.0)
-#: Arrows shorter than this in the image are not drawn (approach along the view ray).
+#: Arrows shorter than this outside the marker are not drawn (approach along the view ray).
 MIN_ARROW_PX = 2.0
 ARROW_WIDTH_PX = 2
 #: Marker radius as a fraction of the shorter image side, with a floor in pixels.
@@ -98,18 +98,33 @@ def _to_camera(result: PredictResult, camera_to_base: Any) -> tuple[np.ndarray, 
     return (positions - t) @ R, approaches @ R
 
 
-def _draw_arrow(draw: ImageDraw.ImageDraw, tail: np.ndarray, head: np.ndarray, colour: RGB) -> None:
-    direction = head - tail
+def _draw_arrow(
+    draw: ImageDraw.ImageDraw,
+    tail: np.ndarray,
+    contact: np.ndarray,
+    colour: RGB,
+    stop_short_px: float,
+) -> None:
+    """An arrow from ``tail`` towards ``contact``, its head ``stop_short_px`` before it."""
+    direction = contact - tail
     length = float(np.hypot(*direction))
-    if not np.isfinite(length) or length < MIN_ARROW_PX:
+    if not np.isfinite(length) or length < MIN_ARROW_PX + stop_short_px:
         return
-    draw.line([tuple(tail), tuple(head)], fill=colour, width=ARROW_WIDTH_PX)
-    back = -direction / length * ARROW_HEAD_PX
+    unit = direction / length
+    head = contact - unit * stop_short_px
+    back = -unit * ARROW_HEAD_PX
+    wings = []
     for sign in (1.0, -1.0):
-        angle = sign * ARROW_HEAD_HALF_ANGLE_RAD
-        c, s = math.cos(angle), math.sin(angle)
-        wing = np.array([c * back[0] - s * back[1], s * back[0] + c * back[1]])
-        draw.line([tuple(head), tuple(head + wing)], fill=colour, width=ARROW_WIDTH_PX)
+        c, s = (
+            math.cos(sign * ARROW_HEAD_HALF_ANGLE_RAD),
+            math.sin(sign * ARROW_HEAD_HALF_ANGLE_RAD),
+        )
+        wings.append(head + np.array([c * back[0] - s * back[1], s * back[0] + c * back[1]]))
+    segments = [(tail, head), *((head, wing) for wing in wings)]
+    # A dark halo under the coloured stroke keeps the arrow visible on any depth colour.
+    for fill, width in ((OUTLINE_RGB, ARROW_WIDTH_PX + 2), (colour, ARROW_WIDTH_PX)):
+        for start, end in segments:
+            draw.line([tuple(start), tuple(end)], fill=fill, width=width)
 
 
 def render_overlay(
@@ -150,7 +165,7 @@ def render_overlay(
         colour = score_colour(grasp.score)
         centre = np.asarray(grasp.pixel[:2], dtype=np.float64)
         if in_front[index]:
-            _draw_arrow(draw, centre + arrow_offsets[index], centre, colour)
+            _draw_arrow(draw, centre + arrow_offsets[index], centre, colour, radius)
         u, v = centre
         draw.ellipse(
             [u - radius, v - radius, u + radius, v + radius],
