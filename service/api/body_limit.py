@@ -1,0 +1,89 @@
+"""Request body limit, enforced while the body is read.
+
+A declared ``Content-Length`` over the limit is refused with 413 before a single body
+byte is read. A body without a length (chunked) or one that lies about it is counted as
+it arrives, and the first chunk past the limit aborts the read with 413, so at most
+``max_body_bytes`` plus one chunk is ever held in memory.
+"""
+
+from __future__ import annotations
+
+from starlette.datastructures import Headers
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
+
+from service.api.errors import error_response, request_id_of
+from service.api.metrics import ServiceMetrics
+from service.errors import DecodeError, PayloadTooLargeError
+
+REJECT_REASON = "body_too_large"
+
+
+class BodyTooLargeError(PayloadTooLargeError):
+    """Raised from ``receive`` when the body grows past the limit."""
+
+
+class BodyLimitMiddleware:
+    """Refuses request bodies larger than ``max_body_bytes`` with 413."""
+
+    def __init__(self, app: ASGIApp, *, max_body_bytes: int, metrics: ServiceMetrics) -> None:
+        self.app = app
+        self.max_body_bytes = max_body_bytes
+        self.metrics = metrics
+
+    def _too_large(self, size: str) -> BodyTooLargeError:
+        return BodyTooLargeError(
+            f"request body of {size} exceeds the limit of {self.max_body_bytes} bytes",
+            field="body",
+        )
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        request_id = request_id_of(scope.get("state"))
+        declared = Headers(scope=scope).get("content-length")
+        if declared is not None:
+            try:
+                length = int(declared)
+                if length < 0:
+                    raise ValueError(declared)
+            except ValueError:
+                exc: Exception = DecodeError("is not a valid length", field="Content-Length")
+                await error_response(400, DecodeError.code, str(exc), request_id)(
+                    scope, receive, send
+                )
+                return
+            if length > self.max_body_bytes:
+                self.metrics.reject(REJECT_REASON)
+                too_large = self._too_large(f"{length} bytes")
+                # Not reading the body: tell the client this connection is done with.
+                await error_response(413, too_large.code, too_large.message, request_id,
+                                     headers={"Connection": "close"})(scope, receive, send)
+                return
+
+        received = 0
+        started = False
+
+        async def counting_receive() -> Message:
+            nonlocal received
+            message = await receive()
+            if message["type"] == "http.request":
+                received += len(message.get("body", b""))
+                if received > self.max_body_bytes:
+                    self.metrics.reject(REJECT_REASON)
+                    raise self._too_large(f"more than {self.max_body_bytes} bytes")
+            return message
+
+        async def tracking_send(message: Message) -> None:
+            nonlocal started
+            if message["type"] == "http.response.start":
+                started = True
+            await send(message)
+
+        try:
+            await self.app(scope, counting_receive, tracking_send)
+        except BodyTooLargeError as exc:
+            if started:
+                raise
+            await error_response(413, exc.code, exc.message, request_id,
+                                 headers={"Connection": "close"})(scope, receive, send)

@@ -1,0 +1,226 @@
+"""Read a predict request body, JSON or multipart, into one validated ``PredictInput``.
+
+Both content types of API.md end up the same: validated ``PredictOptions`` plus the
+still-encoded depth (and mask) bytes. Decoding the images is CPU work and happens in
+the route, inside an inference slot; this step only parses and validates the envelope.
+
+- ``application/json``: ``schemas.PredictRequest``; the depth is base64 in
+  ``depth.data``, the mask base64 in ``mask``.
+- ``multipart/form-data``: a file part ``depth`` (PNG, NPY or TIFF, told apart by their
+  magic bytes), a part ``request`` with the JSON of ``schemas.PredictOptions``, and
+  optionally a part ``scale`` (metres per unit of uint16 depth, default 0.001) and a
+  file part ``mask`` (PNG or NPY) instead of the base64 ``mask`` field.
+
+Validation failures raise FastAPI's ``RequestValidationError`` so that they get the
+same 422 message (``intrinsics.fx: Input should be greater than 0``) in both cases.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+from fastapi import Request
+from fastapi.exceptions import RequestValidationError
+from pydantic import ValidationError
+from starlette.datastructures import UploadFile
+
+from service import schemas
+from service.codecs.depth import decode_base64, sniff_encoding
+from service.errors import DecodeError, InvalidFieldError, UnsupportedMediaTypeError
+
+JSON_MEDIA_TYPE = "application/json"
+MULTIPART_MEDIA_TYPE = "multipart/form-data"
+PART_DEPTH = "depth"
+PART_REQUEST = "request"
+PART_SCALE = "scale"
+PART_MASK = "mask"
+MULTIPART_PARTS = frozenset({PART_DEPTH, PART_REQUEST, PART_SCALE, PART_MASK})
+#: At most this many file parts (depth, mask) and form fields (request, scale).
+MAX_FILE_PARTS = 2
+MAX_FIELD_PARTS = 2
+REJECT_REASON_MEDIA_TYPE = "unsupported_media_type"
+
+
+@dataclass(frozen=True)
+class PredictInput:
+    """A parsed request: options, and the depth/mask still encoded.
+
+    ``depth_field`` is how error messages name the depth (``depth.data`` in JSON,
+    ``depth`` in multipart); ``mask_bytes`` is ``None`` without a mask.
+    """
+
+    options: schemas.PredictOptions
+    depth_bytes: bytes
+    depth_encoding: str
+    depth_scale: float
+    depth_dtype: str | None
+    depth_width: int | None
+    depth_height: int | None
+    depth_field: str
+    mask_bytes: bytes | None
+
+
+def media_type_of(request: Request) -> str:
+    """The request's media type, lower case, without parameters."""
+    return request.headers.get("content-type", "").split(";", 1)[0].strip().lower()
+
+
+def _validation_error(exc: ValidationError, *, whole: str) -> RequestValidationError:
+    """FastAPI's 422 error from pydantic's; problems of the whole document are named
+    ``whole`` (``body`` for JSON, ``request`` for the multipart part)."""
+    errors = []
+    for error in exc.errors(include_url=False, include_context=False, include_input=False):
+        location = tuple(error.get("loc", ())) or (whole,)
+        errors.append({**error, "loc": location})
+    return RequestValidationError(errors)
+
+
+async def read_predict_input(request: Request) -> PredictInput:
+    """Parse the body of a predict request of either content type (FastAPI dependency)."""
+    media_type = media_type_of(request)
+    if media_type == JSON_MEDIA_TYPE or media_type.endswith("+json"):
+        return await _read_json(request)
+    if media_type == MULTIPART_MEDIA_TYPE:
+        return await _read_multipart(request)
+    request.app.state.metrics.reject(REJECT_REASON_MEDIA_TYPE)
+    raise UnsupportedMediaTypeError(
+        f"must be {JSON_MEDIA_TYPE} or {MULTIPART_MEDIA_TYPE}, got {media_type or 'none'!r}",
+        field="Content-Type",
+    )
+
+
+async def _read_json(request: Request) -> PredictInput:
+    body = await request.body()
+    try:
+        parsed = schemas.PredictRequest.model_validate_json(body)
+    except ValidationError as exc:
+        raise _validation_error(exc, whole="body") from None
+    depth = parsed.depth
+    options = schemas.PredictOptions.model_validate(parsed.model_dump(exclude={"depth"}))
+    mask = decode_base64(parsed.mask, field=PART_MASK) if parsed.mask is not None else None
+    return PredictInput(
+        options=options,
+        depth_bytes=decode_base64(depth.data, field="depth.data"),
+        depth_encoding=depth.encoding,
+        depth_scale=depth.scale,
+        depth_dtype=depth.dtype,
+        depth_width=depth.width,
+        depth_height=depth.height,
+        depth_field="depth.data",
+        mask_bytes=mask,
+    )
+
+
+async def _part_bytes(value: UploadFile | str) -> bytes:
+    if isinstance(value, UploadFile):
+        return await value.read()
+    return value.encode("utf-8")
+
+
+def _parse_scale(text: str) -> float:
+    try:
+        scale = float(text)
+    except ValueError:
+        raise InvalidFieldError(f"must be a number, got {text[:32]!r}", field=PART_SCALE) \
+            from None
+    if not (math.isfinite(scale) and 0.0 < scale <= 1.0):
+        raise InvalidFieldError(f"must be in (0, 1] metres per unit, got {scale!r}",
+                                field=PART_SCALE)
+    return scale
+
+
+async def _read_multipart(request: Request) -> PredictInput:
+    settings = request.app.state.settings
+    form = await request.form(max_files=MAX_FILE_PARTS, max_fields=MAX_FIELD_PARTS,
+                              max_part_size=settings.max_body_bytes)
+    try:
+        unexpected = sorted(set(form.keys()) - MULTIPART_PARTS)
+        if unexpected:
+            raise InvalidFieldError(
+                f"unexpected part(s) {', '.join(unexpected)}; expected "
+                f"{', '.join(sorted(MULTIPART_PARTS))}", field="body")
+        depth_part = form.get(PART_DEPTH)
+        if not isinstance(depth_part, UploadFile):
+            raise InvalidFieldError("a file part with the depth image is required",
+                                    field=PART_DEPTH)
+        request_part = form.get(PART_REQUEST)
+        if request_part is None:
+            raise InvalidFieldError("a part with the request JSON (without depth) is required",
+                                    field=PART_REQUEST)
+        try:
+            options = schemas.PredictOptions.model_validate_json(await _part_bytes(request_part))
+        except ValidationError as exc:
+            raise _validation_error(exc, whole=PART_REQUEST) from None
+        scale_part = form.get(PART_SCALE)
+        scale = schemas.DEFAULT_DEPTH_SCALE
+        if scale_part is not None:
+            scale = _parse_scale((await _part_bytes(scale_part)).decode("utf-8", "replace"))
+        mask_part = form.get(PART_MASK)
+        if mask_part is not None and options.mask is not None:
+            raise InvalidFieldError("give the mask either as a file part or in the request "
+                                    "JSON, not both", field=PART_MASK)
+        mask: bytes | None = None
+        if isinstance(mask_part, UploadFile):
+            mask = await mask_part.read()
+        elif options.mask is not None:
+            mask = decode_base64(options.mask, field=PART_MASK)
+        depth_bytes = await depth_part.read()
+    finally:
+        await form.close()
+    if not depth_bytes:
+        raise DecodeError("the file part is empty", field=PART_DEPTH)
+    encoding = sniff_encoding(depth_bytes)
+    if encoding is None:
+        raise DecodeError("is not a PNG, NPY or TIFF file", field=PART_DEPTH)
+    return PredictInput(
+        options=options,
+        depth_bytes=depth_bytes,
+        depth_encoding=encoding,
+        depth_scale=scale,
+        depth_dtype=None,
+        depth_width=None,
+        depth_height=None,
+        depth_field=PART_DEPTH,
+        mask_bytes=mask,
+    )
+
+
+def predict_request_body_openapi() -> dict[str, Any]:
+    """The OpenAPI ``requestBody`` of predict: both content types, referencing the
+    component schemas ``PredictRequest`` and ``PredictOptions``."""
+    return {
+        "required": True,
+        "content": {
+            JSON_MEDIA_TYPE: {"schema": {"$ref": "#/components/schemas/PredictRequest"}},
+            MULTIPART_MEDIA_TYPE: {
+                "schema": {
+                    "type": "object",
+                    "required": [PART_DEPTH, PART_REQUEST],
+                    "properties": {
+                        PART_DEPTH: {
+                            "type": "string", "format": "binary",
+                            "description": "Depth image file: 16-bit grayscale PNG, NPY "
+                            "(uint16 or float32, 2-D) or 16-bit / float32 TIFF.",
+                        },
+                        PART_REQUEST: {
+                            "$ref": "#/components/schemas/PredictOptions",
+                            "description": "The JSON body without `depth`.",
+                        },
+                        PART_SCALE: {
+                            "type": "number", "exclusiveMinimum": 0, "maximum": 1,
+                            "default": schemas.DEFAULT_DEPTH_SCALE,
+                            "description": "Metres per unit of uint16 depth.",
+                        },
+                        PART_MASK: {
+                            "type": "string", "format": "binary",
+                            "description": "Optional ROI image (PNG or NPY), same size; "
+                            "nonzero = may be grasped.",
+                        },
+                    },
+                },
+                "encoding": {PART_REQUEST: {"contentType": JSON_MEDIA_TYPE}},
+            },
+        },
+    }
