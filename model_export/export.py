@@ -117,6 +117,7 @@ class ExportInputs:
     dataset_card_sha256: str | None = None
     dataset_description: str = "synthetic parity clouds only (no dataset given)"
     training: dict[str, Any] = field(default_factory=dict)
+    label_quality_threshold: float | None = None
 
 
 # --------------------------------------------------------------------------- export
@@ -342,7 +343,9 @@ def scenes_from_records(records: Iterable[Any], num_points: int, count: int = DE
         normals = np.asarray(record.normals_base, dtype=np.float32)
         if points.shape[0] == 0:
             continue
-        order = fps_with_padding(points, num_points, rng)
+        # Dataset records already hold the network input in FPS order; keep it as is.
+        order = (np.arange(num_points) if points.shape[0] == num_points
+                 else fps_with_padding(points, num_points, rng))
         label = str(getattr(record, "scene_id", f"record-{index}"))
         scenes.append(ParityScene(points[order], normals[order], label))
     return scenes
@@ -376,6 +379,7 @@ def build_manifest(graph: ExportedGraph, parity: ParityReport, info: ExportInput
         preprocess=info.preprocess,
         cup_radius_m=info.cup_radius_m,
         positive_threshold=info.positive_threshold,
+        label_quality_threshold=info.label_quality_threshold,
         training_config=info.training_config,
         training_config_sha256=canonical_json_sha256(info.training_config),
         dataset_card_sha256=info.dataset_card_sha256,
@@ -520,3 +524,172 @@ def numeric_metrics(evaluation: Any, prefix: str = "") -> dict[str, float]:
     elif isinstance(evaluation, int | float) and math.isfinite(float(evaluation)):
         out[prefix.rstrip(".")] = float(evaluation)
     return out
+
+
+# --------------------------------------------------------------------------- checkpoints
+
+#: Keys of a checkpoint dict that may hold the network's weights, most specific first.
+_STATE_KEYS = ("net", "model", "model_state", "state_dict")
+#: Prefix of the exported network's weights inside a ``GraspTrainModule`` state dict.
+_TRAIN_MODULE_PREFIX = "net."
+#: Evaluation JSON files looked for beside a checkpoint, in order.
+EVALUATION_FILES = ("evaluation.json", "eval.json", "metrics.json")
+#: Dataset card files looked for in a data root, in order.
+DATASET_CARD_FILES = ("card.json", "dataset_card.json", "CARD.json")
+
+
+def _network_state(checkpoint: dict[str, Any]) -> dict[str, torch.Tensor]:
+    for key in _STATE_KEYS:
+        state = checkpoint.get(key)
+        if isinstance(state, dict) and state:
+            break
+    else:
+        raise ExportError(f"checkpoint holds no weights under any of {list(_STATE_KEYS)}")
+    if any(k.startswith(_TRAIN_MODULE_PREFIX) for k in state):
+        state = {k[len(_TRAIN_MODULE_PREFIX):]: v for k, v in state.items()
+                 if k.startswith(_TRAIN_MODULE_PREFIX)}
+    return state
+
+
+def _first_existing(directory: Path, names: Sequence[str]) -> Path | None:
+    for name in names:
+        if (directory / name).is_file():
+            return directory / name
+    return None
+
+
+def load_checkpoint_network(checkpoint_path: Path) -> tuple[torch.nn.Module, Any, dict[str, Any]]:
+    """``(GraspNet in eval mode, TrainConfig, raw checkpoint dict)`` from a training checkpoint.
+
+    The checkpoint must carry its config (``config``: ``TrainConfig.to_dict()``) so the
+    network is rebuilt exactly as trained; weights must load with no missing or
+    unexpected keys.
+    """
+    from model_export.config import TrainConfig
+    from model_export.nets.grasp_net import GraspNet
+
+    try:
+        checkpoint = torch.load(checkpoint_path, map_location="cpu", weights_only=False)
+    except Exception as exc:  # torch.load raises OSError, RuntimeError, UnpicklingError, ...
+        raise ExportError(f"cannot read checkpoint {checkpoint_path}: {exc}") from exc
+    if not isinstance(checkpoint, dict) or "config" not in checkpoint:
+        raise ExportError(f"{checkpoint_path} is not a training checkpoint with a saved config")
+    config = checkpoint["config"]
+    cfg = config if isinstance(config, TrainConfig) else TrainConfig.from_dict(config)
+    net = GraspNet.from_config(cfg)
+    missing, unexpected = net.load_state_dict(_network_state(checkpoint), strict=False)
+    if missing or unexpected:
+        raise ExportError(
+            f"checkpoint weights do not fit the config's network: missing {missing[:5]}, "
+            f"unexpected {unexpected[:5]}"
+        )
+    return net.eval(), cfg, checkpoint
+
+
+def _training_facts(checkpoint: dict[str, Any]) -> dict[str, Any]:
+    facts: dict[str, Any] = {}
+    for key in ("step", "steps", "epoch", "epochs", "wall_time_s", "train_time_s", "elapsed_s",
+                "best_val_loss", "val_loss", "scenes_seen", "created"):
+        value = checkpoint.get(key)
+        if isinstance(value, int | float | str) and not isinstance(value, bool):
+            facts[key] = value
+    return facts
+
+
+def _describe_dataset(card: dict[str, Any] | None, data_root: Path | None, split: str) -> str:
+    if card is None:
+        if data_root is None:
+            return "No dataset was given at export; parity ran on synthetic clouds."
+        return f"Scenes under `{data_root.name}` (split `{split}` for parity); no dataset card found."
+    lines = ["Synthetic scenes rendered and labelled by this project's data engine "
+             "(model_export: objects, scenes, render, labels)."]
+    for key in sorted(card):
+        value = card[key]
+        if isinstance(value, str | int | float | bool):
+            lines.append(f"- {key}: {value}")
+        elif isinstance(value, dict) and all(isinstance(v, int | float) for v in value.values()):
+            lines.append(f"- {key}: " + ", ".join(f"{k} {v}" for k, v in sorted(value.items())))
+    return "\n".join(lines)
+
+
+def export_checkpoint(
+    checkpoint_path: str | Path,
+    out_dir: str | Path,
+    *,
+    data_root: str | Path | None = None,
+    split: str = "val",
+    name: str = DEFAULT_MODEL_NAME,
+    version: str | None = None,
+    evaluation_path: str | Path | None = None,
+    parity_scenes: int = DEFAULT_PARITY_SCENES,
+) -> Manifest:
+    """Export a training checkpoint to a verified bundle (``suction-grasp export``).
+
+    Preprocessing parameters, cup radius and label threshold are taken from the
+    checkpoint when it records them, else from the dataset card, else the service
+    defaults (``PreprocessParams`` with the network's point count); the manifest then
+    says which. Held-out parity scenes come from ``data_root``/``split`` when given.
+    """
+    from service.geometry.preprocess import PreprocessParams
+    from service.types import DEFAULT_CUP_RADIUS_M
+
+    checkpoint_path = Path(checkpoint_path)
+    net, cfg, checkpoint = load_checkpoint_network(checkpoint_path)
+    num_points = cfg.backbone.num_points
+
+    card: dict[str, Any] | None = None
+    card_sha: str | None = None
+    scenes: list[ParityScene] | None = None
+    source = "synthetic"
+    root = Path(data_root) if data_root is not None else None
+    if root is not None:
+        card_path = _first_existing(root, DATASET_CARD_FILES)
+        if card_path is not None:
+            card_sha = sha256_file(card_path)
+            card = json.loads(card_path.read_text(encoding="utf-8"))
+        from model_export.dataset import ShardDataset
+
+        scenes = scenes_from_records(ShardDataset(root, split), num_points, parity_scenes)
+        source = f"dataset:{split}"
+        if not scenes:
+            raise ExportError(f"no scenes in split {split!r} under {root}")
+
+    def recorded(key: str) -> Any:
+        if key in checkpoint:
+            return checkpoint[key]
+        return card.get(key) if card else None
+
+    preprocess = recorded("preprocess")
+    if preprocess is None:
+        logger.warning("neither checkpoint nor dataset card records preprocessing; "
+                       "using the service defaults with %d points", num_points)
+        preprocess = PreprocessParams(num_points=num_points).to_dict()
+    preprocess = PreprocessParams.from_dict(dict(preprocess)).to_dict()
+    preprocess["num_points"] = num_points
+
+    evaluation_file = Path(evaluation_path) if evaluation_path else _first_existing(
+        checkpoint_path.parent, EVALUATION_FILES)
+    metrics: dict[str, float] = {}
+    if evaluation_file is not None:
+        metrics = numeric_metrics(json.loads(evaluation_file.read_text(encoding="utf-8")))
+    elif isinstance(checkpoint.get("metrics"), dict):
+        metrics = numeric_metrics(checkpoint["metrics"])
+
+    info = ExportInputs(
+        num_points=num_points,
+        preprocess=preprocess,
+        cup_radius_m=float(recorded("cup_radius_m") or DEFAULT_CUP_RADIUS_M),
+        positive_threshold=float(cfg.classifier.decision_threshold),
+        label_quality_threshold=(float(recorded("quality_threshold"))
+                                 if recorded("quality_threshold") is not None else None),
+        training_config=cfg.to_dict(),
+        name=name,
+        version=version,
+        metrics=metrics,
+        dataset_card_sha256=card_sha,
+        dataset_description=_describe_dataset(card, root, split),
+        training={**_training_facts(checkpoint), "checkpoint": checkpoint_path.name},
+    )
+    if scenes is None:
+        scenes = synthetic_scenes(num_points, parity_scenes)
+    return export_model(net, out_dir, info, scenes, source)

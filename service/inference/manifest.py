@@ -104,7 +104,13 @@ class Manifest(_Strict):
         description="service.geometry.preprocess.PreprocessParams.to_dict() used in training."
     )
     cup_radius_m: float = Field(gt=0.0)
-    positive_threshold: float = Field(ge=0.0, le=1.0)
+    positive_threshold: float = Field(
+        ge=0.0, le=1.0, description="Score at or above which the network calls a point graspable."
+    )
+    label_quality_threshold: float | None = Field(
+        default=None, description="Quality (seal x wrench) at or above which a training label "
+        "was positive (METHOD.md section 7)."
+    )
     training_config: dict[str, Any]
     training_config_sha256: str
     dataset_card_sha256: str | None = None

@@ -14,11 +14,11 @@ TINY_POINTS = 256
 TINY_SAMPLES = 16
 
 
-def load_tiny_net_module():
-    """Import ``tiny_net.py`` beside this file (tests are not a package in importlib mode)."""
-    name = "_suction_grasp_tests_tiny_net"
+def load_small_nets():
+    """Import ``small_nets.py`` beside this file (tests are not a package in importlib mode)."""
+    name = "_suction_grasp_tests_small_nets"
     if name not in sys.modules:
-        spec = importlib.util.spec_from_file_location(name, Path(__file__).with_name("tiny_net.py"))
+        spec = importlib.util.spec_from_file_location(name, Path(__file__).with_name("small_nets.py"))
         module = importlib.util.module_from_spec(spec)
         sys.modules[name] = module
         spec.loader.exec_module(module)
@@ -27,7 +27,7 @@ def load_tiny_net_module():
 
 @pytest.fixture(scope="session")
 def tiny_net():
-    return load_tiny_net_module().train_tiny_net(TINY_POINTS, TINY_SAMPLES)
+    return load_small_nets().train_tiny_net(TINY_POINTS, TINY_SAMPLES)
 
 
 @pytest.fixture
@@ -41,3 +41,22 @@ def tiny_info() -> ExportInputs:
         name="tiny-test-net",
         metrics={"val.f1": 0.5},
     )
+
+
+@pytest.fixture(scope="session")
+def small_checkpoint(tmp_path_factory):
+    """A checkpoint of the small real GraspNet in the trainer's layout, plus an evaluation."""
+    import json
+
+    import torch
+
+    nets = load_small_nets()
+    cfg = nets.small_config()
+    net = nets.train_small_net(cfg)
+    run_dir = tmp_path_factory.mktemp("run")
+    path = run_dir / "checkpoint.pt"
+    torch.save({"config": cfg.to_dict(), "model": {f"net.{k}": v for k, v in
+                                                    net.state_dict().items()},
+                "step": nets.TRAIN_STEPS, "wall_time_s": 1.5}, path)
+    (run_dir / "evaluation.json").write_text(json.dumps({"test": {"f1": 0.42, "top1_cm": 2.5}}))
+    return path

@@ -1,0 +1,67 @@
+"""``suction-grasp export``: a training checkpoint to a verified ONNX model bundle."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+
+from model_export.export import DEFAULT_MODEL_NAME, DEFAULT_PARITY_SCENES, ExportError
+
+COMMAND = "export"
+
+
+def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
+    """Add the ``export`` subcommand to the ``suction-grasp`` CLI."""
+    parser = subparsers.add_parser(
+        COMMAND,
+        help="export a trained checkpoint to model.onnx + manifest.json + MODEL_CARD.md",
+        description="Export the whole inference path of a checkpoint to ONE ONNX file, check "
+        "onnxruntime against torch on held-out scenes (scores within 1e-4, identical "
+        "sampled points), and only then write the bundle.",
+    )
+    parser.add_argument("--checkpoint", required=True, help="training checkpoint (.pt)")
+    parser.add_argument("--out", required=True, help="bundle directory to write")
+    parser.add_argument("--data", default=None, help="dataset root for held-out parity scenes")
+    parser.add_argument("--split", default="val", help="dataset split for parity (default: val)")
+    parser.add_argument("--name", default=DEFAULT_MODEL_NAME, help="model name in the manifest")
+    parser.add_argument("--version", default=None,
+                        help="model version (default: export date and sha256 prefix)")
+    parser.add_argument("--evaluation", default=None,
+                        help="evaluation JSON (default: one found beside the checkpoint)")
+    parser.add_argument("--parity-scenes", type=int, default=DEFAULT_PARITY_SCENES,
+                        help=f"scenes for the parity check (default: {DEFAULT_PARITY_SCENES})")
+    parser.set_defaults(func=run)
+    return parser
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run the export; 0 on success, 1 when the export or its parity check fails."""
+    from model_export.export import export_checkpoint
+
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    try:
+        manifest = export_checkpoint(
+            args.checkpoint, args.out, data_root=args.data, split=args.split, name=args.name,
+            version=args.version, evaluation_path=args.evaluation,
+            parity_scenes=args.parity_scenes,
+        )
+    except ExportError as exc:
+        print(f"export failed, nothing written: {exc}", file=sys.stderr)
+        return 1
+    print(f"wrote {args.out}: {manifest.name} {manifest.version} sha256 {manifest.sha256}")
+    print(f"parity over {manifest.parity.scenes} scenes ({manifest.parity.source}): "
+          f"max |score diff| {manifest.parity.max_abs_point_score_diff:.2e}, indices identical")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Standalone entry point: ``python -m model_export.export_cli --checkpoint ...``."""
+    parser = argparse.ArgumentParser(prog="suction-grasp")
+    register(parser.add_subparsers(dest="command", required=True))
+    args = parser.parse_args([COMMAND, *(argv if argv is not None else sys.argv[1:])])
+    return args.func(args)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,60 @@
+"""``suction-grasp export`` from a training checkpoint of the real GraspNet."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from model_export.config import TrainConfig
+from model_export.export import ExportError, export_checkpoint, load_checkpoint_network
+from model_export.export_cli import main
+from service.inference.manifest import load_bundle, read_manifest
+
+# torch's dynamo exporter pickles pytree specs through a deprecated isinstance check.
+pytestmark = pytest.mark.filterwarnings(
+    r"ignore:`isinstance\(treespec, LeafSpec\)` is deprecated:FutureWarning"
+)
+
+
+def test_checkpoint_network_is_rebuilt_from_its_saved_config(small_checkpoint):
+    net, cfg, checkpoint = load_checkpoint_network(small_checkpoint)
+    assert isinstance(cfg, TrainConfig) and cfg.backbone.num_points == 256
+    assert not net.training
+    saved = checkpoint["model"]
+    for key, value in net.state_dict().items():
+        assert torch.equal(value, saved[f"net.{key}"]), key
+
+
+def test_export_checkpoint_records_config_metrics_and_training(small_checkpoint, tmp_path):
+    manifest = export_checkpoint(small_checkpoint, tmp_path / "bundle")
+    cfg = TrainConfig.from_dict(manifest.training_config)
+    assert manifest.num_points == cfg.backbone.num_points == manifest.preprocess["num_points"]
+    assert manifest.metrics == {"test.f1": 0.42, "test.top1_cm": 2.5}
+    assert manifest.training["step"] == 8 and manifest.training["checkpoint"] == "checkpoint.pt"
+    assert manifest.parity.source == "synthetic" and manifest.parity.sample_indices_equal
+    assert manifest.positive_threshold == cfg.classifier.decision_threshold
+    load_bundle(tmp_path / "bundle")
+
+
+def test_checkpoint_without_config_is_refused(tmp_path):
+    path = tmp_path / "bare.pt"
+    torch.save({"model": {}}, path)
+    with pytest.raises(ExportError, match="saved config"):
+        load_checkpoint_network(path)
+
+
+def test_cli_exports_and_reports(small_checkpoint, tmp_path, capsys):
+    out = tmp_path / "cli-bundle"
+    assert main(["--checkpoint", str(small_checkpoint), "--out", str(out), "--name", "cli-net",
+                 "--version", "1.2.3", "--parity-scenes", "2"]) == 0
+    manifest = read_manifest(out)
+    assert (manifest.name, manifest.version, manifest.parity.scenes) == ("cli-net", "1.2.3", 2)
+    assert manifest.sha256 in capsys.readouterr().out
+
+
+def test_cli_fails_cleanly_on_a_bad_checkpoint(tmp_path, capsys):
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"not a checkpoint")
+    assert main(["--checkpoint", str(bad), "--out", str(tmp_path / "x")]) == 1
+    assert "nothing written" in capsys.readouterr().err
+    assert not (tmp_path / "x").exists()
