@@ -1,0 +1,178 @@
+"""Loss terms of the thesis's networks (METHOD.md §3-5, thesis eq. 4.2-4.6, 4.18, 6.4,
+6.7, 6.9), each a plain function of tensors, and ``total_loss`` that weighs them.
+
+Squared distances in the MSE and Chamfer terms are divided by ``distance_scale_m``^2,
+so those terms are O(1) next to the cross-entropies instead of O(1e-4 m^2).
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from model_export.config import LossConfig, TrainConfig
+from model_export.nets.classifier import positive_probability
+from model_export.nets.grasp_net import TrainOutputs, apply_sampling
+from model_export.nets.pointnet2 import square_distance
+
+#: Stand-in for "no such point" in masked minima, m^2 (far beyond any scene).
+FAR_M2 = 1e6
+#: Quality within this of a scene's best counts as "the best labelled point" (ties).
+BEST_QUALITY_TOLERANCE = 1e-6
+
+
+def best_point_mask(quality: Tensor) -> Tensor:
+    """(B, N) quality -> (B, N) bool, the scene's best labelled point(s)."""
+    best = quality.amax(dim=1, keepdim=True)
+    return (quality >= best - BEST_QUALITY_TOLERANCE) & (best > 0)
+
+
+def classification_loss(logits: Tensor, labels: Tensor, positive_weight: float) -> Tensor:
+    """Cross-entropy (eq. 6.4) over every point; logits (B, N, 2), labels (B, N) bool."""
+    weight = torch.tensor([1.0, positive_weight], dtype=logits.dtype, device=logits.device)
+    return F.cross_entropy(logits.reshape(-1, 2), labels.reshape(-1).long(), weight=weight)
+
+
+def masked_min_sq_distance(queries: Tensor, points: Tensor, mask: Tensor) -> Tensor:
+    """Squared distance from each query to its nearest *masked-in* point.
+
+    Args:
+        queries: (B, M, 3); points: (B, N, 3); mask: (B, N) bool.
+
+    Returns:
+        (B, M); FAR_M2 where a scene's mask is empty.
+    """
+    sq = square_distance(queries, points)
+    sq = sq.masked_fill(~mask.unsqueeze(1), FAR_M2)
+    return sq.amin(dim=-1)
+
+
+def top_m_loss(logits: Tensor, xyz: Tensor, best_mask: Tensor, m: int, scale_m: float) -> Tensor:
+    """The top-M term (eq. 6.7): the M best-scored points against the best labelled point.
+
+    The points' positions are inputs, not outputs, so the gradient reaches the network
+    through the scores: each of the current top M pays its probability times its
+    squared distance to the nearest best labelled point, which pushes far points out of
+    the top of the ranking and lets near ones in. Scenes with no best point are skipped.
+
+    Args:
+        logits: (B, N, 2); xyz: (B, N, 3) metres; best_mask: (B, N) bool.
+
+    Returns:
+        () loss.
+    """
+    probability = positive_probability(logits)
+    top_p, top_idx = torch.topk(probability, min(m, probability.shape[1]), dim=1)
+    top_xyz = torch.gather(xyz, 1, top_idx.unsqueeze(-1).expand(-1, -1, 3))
+    sq = masked_min_sq_distance(top_xyz, xyz, best_mask) / (scale_m * scale_m)
+    valid = best_mask.any(dim=1)
+    if not bool(valid.any()):
+        return logits.sum() * 0.0
+    return (top_p * sq)[valid].mean()
+
+
+def sampling_loss(selection: Tensor) -> Tensor:
+    """The selection matrix's uniqueness loss (eq. 4.18), (B, M, N) -> ().
+
+    Per column c_j = sum_i S[i, j], the term | |c_j - 0.5| - 0.5 | is 0 exactly when a
+    point is picked 0 or 1 times and grows when it is picked twice or more. The thesis
+    takes the last absolute value ("lastly the absolute value"); without it the term
+    would be smallest at c_j = 0.5, rewarding half-picked points instead.
+    """
+    column = selection.sum(dim=1)
+    return ((column - 0.5).abs() - 0.5).abs().mean()
+
+
+def soft_label_ce(logits: Tensor, targets: Tensor) -> Tensor:
+    """Binary cross-entropy of 2-class logits (..., 2) against soft targets (...) in [0, 1]."""
+    log_p = torch.log_softmax(logits, dim=-1)
+    return -(targets * log_p[..., 1] + (1.0 - targets) * log_p[..., 0]).mean()
+
+
+def sample_to_label_mse(sample_xyz: Tensor, xyz: Tensor, positives: Tensor,
+                        scale_m: float) -> Tensor:
+    """MSE between the sampled points and the labelled grasp points (eq. 6.9): each
+    sampled point against its nearest positive, averaged over scenes with positives."""
+    valid = positives.any(dim=1)
+    if not bool(valid.any()):
+        return sample_xyz.sum() * 0.0
+    sq = masked_min_sq_distance(sample_xyz, xyz, positives) / (scale_m * scale_m)
+    return sq[valid].mean()
+
+
+def simplification_loss(generated: Tensor, reference: Tensor, mask: Tensor,
+                        scale_m: float) -> Tensor:
+    """Chamfer distance (eq. 4.2) plus the worst generated point's distance (eq. 4.3).
+
+    Args:
+        generated: (B, M, 3); reference: (B, N, 3); mask: (B, N) bool, which reference
+            points count (scenes with none are skipped).
+    """
+    valid = mask.any(dim=1)
+    if not bool(valid.any()):
+        return generated.sum() * 0.0
+    sq = square_distance(generated, reference) / (scale_m * scale_m)  # (B, M, N)
+    far = FAR_M2 / (scale_m * scale_m)
+    gen_to_ref = sq.masked_fill(~mask.unsqueeze(1), far).amin(dim=2)  # (B, M)
+    ref_to_gen = sq.amin(dim=1)  # (B, N)
+    count = mask.sum(dim=1).clamp_min(1).to(sq.dtype)
+    ref_term = (ref_to_gen * mask).sum(dim=1) / count
+    per_scene = ref_term + gen_to_ref.mean(dim=1) + gen_to_ref.amax(dim=1)
+    return per_scene[valid].mean()
+
+
+def single_point_loss(logits: Tensor, labels: Tensor) -> Tensor:
+    """Cross-entropy (eq. 6.4) of the single-point scorer; logits, labels (B, C)."""
+    return F.binary_cross_entropy_with_logits(logits, labels.to(logits.dtype))
+
+
+def total_loss(outputs: TrainOutputs, quality: Tensor, labels: Tensor, cfg: TrainConfig,
+               candidate_labels: Tensor | None = None) -> tuple[Tensor, dict[str, float]]:
+    """Weighted sum of every term that applies to this run.
+
+    Args:
+        outputs: the training forward's outputs.
+        quality: (B, N) float32 label quality in [0, 1].
+        labels: (B, N) bool, quality >= the dataset's threshold.
+        cfg: the run's config (which sampler, the weights).
+        candidate_labels: (B, C) bool labels of the single-point candidates, or None.
+
+    Returns:
+        the loss and a dict of each term's value for logging.
+    """
+    w: LossConfig = cfg.loss
+    xyz = outputs.xyz
+    terms: dict[str, Tensor] = {}
+    terms["ce"] = classification_loss(outputs.logits, labels, w.positive_class_weight)
+    loss = terms["ce"]
+    if w.top_m_weight > 0:
+        terms["top_m"] = top_m_loss(outputs.logits, xyz, best_point_mask(quality), w.top_m,
+                                    w.distance_scale_m)
+        loss = loss + w.top_m_weight * terms["top_m"]
+    if outputs.sample_weights is not None:
+        assert outputs.sample_logits is not None and outputs.sample_xyz is not None
+        sample_labels = apply_sampling(labels.to(xyz.dtype).unsqueeze(-1), outputs.sample_weights,
+                                       outputs.sample_index)[..., 0]
+        terms["sample_ce"] = soft_label_ce(outputs.sample_logits, sample_labels)
+        terms["sample_mse"] = sample_to_label_mse(outputs.sample_xyz, xyz, labels,
+                                                  w.distance_scale_m)
+        loss = loss + w.sample_ce_weight * terms["sample_ce"]
+        loss = loss + w.sample_mse_weight * terms["sample_mse"]
+        if outputs.sample_index is None:
+            terms["sampling"] = sampling_loss(outputs.sample_weights)
+            loss = loss + w.sampling_weight * terms["sampling"]
+    if outputs.generated_xyz is not None:
+        assert outputs.projection_t2 is not None
+        reference = labels if cfg.chamfer.chamfer_reference == "positives" else torch.ones_like(labels)
+        terms["simplification"] = simplification_loss(outputs.generated_xyz, xyz, reference,
+                                                      w.distance_scale_m)
+        terms["projection"] = outputs.projection_t2
+        loss = loss + w.simplification_weight * terms["simplification"]
+        loss = loss + w.projection_weight * terms["projection"]
+    if outputs.single_point_logits is not None and candidate_labels is not None:
+        terms["single_point"] = single_point_loss(outputs.single_point_logits, candidate_labels)
+        loss = loss + w.single_point_weight * terms["single_point"]
+    logged = {name: float(value.detach()) for name, value in terms.items()}
+    logged["loss"] = float(loss.detach())
+    return loss, logged

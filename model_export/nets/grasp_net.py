@@ -1,0 +1,117 @@
+"""The composite networks: ``GraspNet`` (the exported inference graph) and
+``GraspTrainModule`` (the same networks plus the training-only outputs).
+
+Export contract (the ONNX export and the service's learned policy rely on it):
+
+    GraspNet.eval().forward(points (B, N, 3) float32, raw base-frame metres, in
+                            farthest-point order; normals (B, N, 3) float32)
+      -> point_scores  (B, N) float32 in [0, 1], P(graspable) of every point
+         sample_indices (B, M) int64 into N, the sampler's picks (sampler "none":
+                        the M best-scored points, best first)
+         sample_scores (B, M) float32, the classifier's score of each pick
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import torch
+from torch import Tensor, nn
+
+from model_export.config import SamplerKind, TrainConfig
+from model_export.nets.classifier import PointClassifier, positive_probability
+from model_export.nets.pointnet2 import PointNet2Backbone, centre_cloud
+from model_export.nets.samplers import ChamferSampler, SelectionSampler, soft_gather
+from model_export.nets.single_point import SinglePointScorer
+
+
+class GraspNet(nn.Module):
+    """Backbone + per-point classifier + optional learned sampler."""
+
+    def __init__(self, cfg: TrainConfig) -> None:
+        super().__init__()
+        self.sampler_kind: SamplerKind = cfg.sampler
+        self.num_samples = cfg.num_samples
+        self.backbone = PointNet2Backbone(cfg.backbone)
+        width = self.backbone.out_channels
+        self.classifier = PointClassifier(width, cfg.classifier)
+        self.sampler: SelectionSampler | ChamferSampler | None
+        if cfg.sampler == "selection":
+            self.sampler = SelectionSampler(width, cfg.selection)
+        elif cfg.sampler == "chamfer":
+            self.sampler = ChamferSampler(width, cfg.chamfer)
+        else:
+            self.sampler = None
+
+    @classmethod
+    def from_config(cls, cfg: TrainConfig) -> GraspNet:
+        return cls(cfg)
+
+    def forward(self, points: Tensor, normals: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        features = self.backbone(points, normals)
+        point_scores = positive_probability(self.classifier(features))
+        if isinstance(self.sampler, SelectionSampler):
+            sample_indices = self.sampler.indices(features)
+        elif isinstance(self.sampler, ChamferSampler):
+            sample_indices = self.sampler.indices(features, centre_cloud(points))
+        else:
+            sample_indices = torch.topk(point_scores, self.num_samples, dim=-1).indices
+        # The classifier is per point, so scoring the sampled features (S . F with a
+        # one-hot S) is the gather of the per-point scores.
+        sample_scores = torch.gather(point_scores, 1, sample_indices)
+        return point_scores, sample_indices, sample_scores
+
+
+class TrainOutputs(NamedTuple):
+    """Everything the losses need from one training forward pass. Sampler fields are
+    None when the run has no sampler; ``single_point_logits`` is None without one."""
+
+    xyz: Tensor  # (B, N, 3) centred cloud, metres
+    logits: Tensor  # (B, N, 2)
+    sample_weights: Tensor | None  # (B, M, N) selection, or (B, M, k) projection
+    sample_index: Tensor | None  # None: dense weights over all N; else (B, M, k)
+    sample_xyz: Tensor | None  # (B, M, 3) soft-sampled points, centred frame
+    sample_logits: Tensor | None  # (B, M, 2) classifier on the soft-sampled features
+    generated_xyz: Tensor | None  # (B, M, 3) Chamfer sampler's raw points
+    projection_t2: Tensor | None  # () Chamfer sampler's t^2
+    single_point_logits: Tensor | None  # (B, C)
+
+
+def apply_sampling(values: Tensor, weights: Tensor, index: Tensor | None) -> Tensor:
+    """Sample per-point values (B, N, C) with a sampler's weights -> (B, M, C)."""
+    if index is None:
+        return torch.bmm(weights, values)
+    return soft_gather(values, weights, index)
+
+
+class GraspTrainModule(nn.Module):
+    """``GraspNet`` plus the optional single-point scorer, with a training forward that
+    returns ``TrainOutputs``. This is the module DDP wraps; ``net`` is what is exported."""
+
+    def __init__(self, cfg: TrainConfig) -> None:
+        super().__init__()
+        self.net = GraspNet.from_config(cfg)
+        self.single_point = SinglePointScorer(cfg.single_point) if cfg.single_point.enabled else None
+
+    def forward(self, points: Tensor, normals: Tensor, selection_noise: Tensor | None = None,
+                candidates: Tensor | None = None) -> TrainOutputs:
+        """points, normals (B, N, 3); selection_noise (B, M, N) or None; candidates
+        (B, C) int64 for the single-point scorer or None."""
+        net = self.net
+        xyz = centre_cloud(points)
+        features = net.backbone(points, normals)
+        logits = net.classifier(features)
+        weights = index = sample_xyz = sample_logits = generated = t2 = None
+        if isinstance(net.sampler, SelectionSampler):
+            weights, _ = net.sampler(features, selection_noise)
+        elif isinstance(net.sampler, ChamferSampler):
+            generated, weights, index = net.sampler(features, xyz)
+            t2 = net.sampler.temperature_squared()
+        if weights is not None:
+            sample_xyz = apply_sampling(xyz, weights, index)
+            sample_logits = net.classifier(apply_sampling(features, weights, index))
+        single = None
+        if self.single_point is not None and candidates is not None:
+            single = self.single_point(points, normals, candidates)
+        return TrainOutputs(xyz, logits, weights, index, sample_xyz, sample_logits, generated,
+                            t2, single)

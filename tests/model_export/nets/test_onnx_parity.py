@@ -1,0 +1,46 @@
+"""torch vs onnxruntime parity of the exported GraspNet (the export contract)."""
+
+import numpy as np
+import onnxruntime as ort
+import pytest
+import torch
+
+from model_export.nets.grasp_net import GraspNet
+
+pytestmark = [
+    pytest.mark.slow,
+    # torch's own exporter code calls its deprecated pytree LeafSpec check.
+    pytest.mark.filterwarnings("ignore:`isinstance\\(treespec, LeafSpec\\)` is deprecated"
+                               ":FutureWarning"),
+    # Naming the same batch axis on both inputs makes the exporter say one name is
+    # dropped; the exported graph still calls both axes "batch".
+    pytest.mark.filterwarnings("ignore:# The axis name. batch will not be used:UserWarning"),
+]
+
+INPUT_NAMES = ["points", "normals"]
+OUTPUT_NAMES = ["point_scores", "sample_indices", "sample_scores"]
+SCORE_TOLERANCE = 1e-4
+
+
+@pytest.mark.parametrize("sampler", ["selection", "chamfer", "none"])
+def test_onnxruntime_matches_torch_with_dynamic_batch(sampler, tiny_cfg, cloud, tmp_path):
+    net = GraspNet.from_config(tiny_cfg(sampler))
+    points, normals = cloud(batch=3, seed=1)
+    net.train()
+    net(points, normals)  # BN running statistics that are not the identity
+    net.eval()
+    path = tmp_path / "model.onnx"
+    torch.onnx.export(net, (points[:2], normals[:2]), str(path), dynamo=True,
+                      external_data=False, input_names=INPUT_NAMES, output_names=OUTPUT_NAMES,
+                      dynamic_shapes=({0: "batch"}, {0: "batch"}))
+    assert not (tmp_path / "model.onnx.data").exists()
+    session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    for b in (1, 3):
+        with torch.no_grad():
+            want = [t.numpy() for t in net(points[:b], normals[:b])]
+        got = session.run(OUTPUT_NAMES, {"points": points[:b].numpy(),
+                                         "normals": normals[:b].numpy()})
+        assert got[1].dtype == np.int64
+        np.testing.assert_array_equal(got[1], want[1])
+        np.testing.assert_allclose(got[0], want[0], atol=SCORE_TOLERANCE, rtol=0)
+        np.testing.assert_allclose(got[2], want[2], atol=SCORE_TOLERANCE, rtol=0)
