@@ -200,7 +200,7 @@ HELPERS = (
     "WIDTH", "HEIGHT", "INTRINSICS", "ANALYTIC_ID", "LEARNED_ID", "API_KEY", "OTHER_KEY",
     "depth_mm", "png_bytes", "tiff_bytes", "npy_bytes", "b64", "json_request",
     "assert_error", "ProbeStack", "ProbePredictor", "probe_model_loader", "probe_client",
-    "TestClient",
+    "TestClient", "Settings",
 )
 
 
