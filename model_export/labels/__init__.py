@@ -1,0 +1,1 @@
+"""Analytic suction labels on the true meshes (``service.scoring.suction``)."""

@@ -1,0 +1,1 @@
+"""CPU ray casting of scenes and the depth-sensor model."""

@@ -1,0 +1,1 @@
+"""Scene composition (table and bin, physics-free settling) and camera placement."""

@@ -1,0 +1,314 @@
+"""Scenes: objects resting on a table or in a bin, and the camera that looks at them.
+
+Physics-free settling: an object is given one of its quasi-static stable poses
+(``ObjectAsset.stable_poses``) and a random yaw, then dropped straight down (-z base)
+until it first touches the support or an object already placed. The contact is found by
+ray casting in both directions between dense surface samples of the falling object and
+of the scene below it, so objects rest on each other without interpenetration (up to
+the sample spacing, ``DROP_SAMPLE_SPACING_M``). Objects resting on others are not
+checked for toppling; their pose is the stable pose on a flat surface.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from model_export.objects.asset import ObjectAsset
+from model_export.objects.catalog import ObjectCatalog
+from model_export.render.raycast import NO_HIT, Raycaster
+from model_export.scenes.cameras import SENSOR_PRESETS, SensorPreset, random_camera_pose
+from service.geometry.camera import CameraIntrinsics
+
+#: Table slab: size (x, y) and thickness, metres.
+TABLE_SIZE_M = (1.6, 1.2)
+TABLE_THICKNESS_M = 0.04
+#: Table top height in the base frame, metres (robot base on, below or above the table).
+TABLE_HEIGHT_RANGE_M = (-0.15, 0.15)
+#: Scene centre in the base frame (x in front of the robot, y to the side), metres.
+SCENE_CENTRE_X_RANGE_M = (0.35, 0.70)
+SCENE_CENTRE_Y_RANGE_M = (-0.30, 0.30)
+#: Clutter objects are dropped within this radius of the centre on a table, metres.
+CLUTTER_RADIUS_RANGE_M = (0.08, 0.20)
+#: Objects per clutter scene (issue 3: 2 to 8).
+CLUTTER_OBJECTS_RANGE = (2, 8)
+#: Bin drops stay this fraction of the bin's half-extents from its centre.
+BIN_INTERIOR_FRACTION = 0.6
+#: Spacing of the surface samples used to find drop contacts, metres.
+DROP_SAMPLE_SPACING_M = 0.004
+#: Upper bound on drop samples per mesh (keeps big meshes cheap).
+MAX_DROP_SAMPLES = 6000
+#: Start height of a drop above everything already in the scene, metres.
+DROP_CLEARANCE_M = 0.05
+#: Tries per clutter object before giving up on it.
+PLACEMENT_TRIES = 4
+#: Objects whose top ends up this high above the support are rejected (towers).
+MAX_STACK_HEIGHT_M = 0.40
+#: Workspace box margin around the objects (x, y), metres, drawn per scene.
+WORKSPACE_MARGIN_RANGE_M = (0.03, 0.12)
+#: Workspace box: below the support top and above the tallest object, metres.
+WORKSPACE_BELOW_M = 0.02
+WORKSPACE_ABOVE_M = 0.10
+#: Kinds of scene.
+KINDS = ("single", "clutter", "mixed")
+#: In "mixed" runs: share of single-object scenes, and of clutter scenes in a bin.
+MIXED_SINGLE_FRACTION = 0.3
+BIN_FRACTION = 0.5
+
+
+def _rot_z(angle: float) -> np.ndarray:
+    c, s = np.cos(angle), np.sin(angle)
+    R = np.eye(4)
+    R[:2, :2] = [[c, -s], [s, c]]
+    return R
+
+
+def _translation(t: np.ndarray) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, 3] = t
+    return T
+
+
+def sample_surface(
+    vertices: np.ndarray, faces: np.ndarray, spacing_m: float, max_count: int,
+    rng: np.random.Generator,
+) -> np.ndarray:
+    """Area-uniform random points (K, 3) on a triangle mesh, about one per spacing^2
+    (at most ``max_count``), plus every vertex. Same frame and units as ``vertices``."""
+    tri = vertices[faces]
+    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    total = float(area.sum())
+    count = int(min(max_count, max(1, total / spacing_m**2)))
+    if total <= 0:
+        return np.asarray(vertices, np.float64)
+    chosen = rng.choice(len(faces), size=count, p=area / total)
+    a, b = rng.random(count), rng.random(count)
+    flip = a + b > 1
+    a[flip], b[flip] = 1 - a[flip], 1 - b[flip]
+    t = tri[chosen]
+    pts = t[:, 0] + a[:, None] * (t[:, 1] - t[:, 0]) + b[:, None] * (t[:, 2] - t[:, 0])
+    return np.vstack([pts, vertices])
+
+
+@dataclass(eq=False)
+class PlacedObject:
+    """An object instance: ``T_base_obj`` (4, 4) places the asset in the base frame."""
+
+    asset: ObjectAsset
+    T_base_obj: np.ndarray
+
+    @property
+    def vertices_base_m(self) -> np.ndarray:
+        R, t = self.T_base_obj[:3, :3], self.T_base_obj[:3, 3]
+        return self.asset.vertices_m @ R.T + t
+
+    @property
+    def com_base_m(self) -> np.ndarray:
+        return self.T_base_obj[:3, :3] @ self.asset.com_m + self.T_base_obj[:3, 3]
+
+
+@dataclass(eq=False)
+class Scene:
+    """Everything needed to render and label one scene (base frame, metres).
+
+    ``objects[i]`` has instance id i; ``supports`` are (vertices, faces) meshes of the
+    table (and bin), instance id -1. ``mesh_list()`` gives objects then supports, the
+    geometry order of ``Raycaster`` built by ``raycaster()``.
+    """
+
+    scene_id: str
+    kind: str
+    support: str
+    objects: list[PlacedObject]
+    supports: list[tuple[np.ndarray, np.ndarray]]
+    support_top_z_m: float
+    preset: SensorPreset
+    intrinsics: CameraIntrinsics
+    T_base_cam: np.ndarray
+    workspace_base_m: tuple[np.ndarray, np.ndarray]
+    _raycaster: Raycaster | None = field(default=None, repr=False)
+
+    def mesh_list(self) -> list[tuple[np.ndarray, np.ndarray]]:
+        return [(o.vertices_base_m, o.asset.faces) for o in self.objects] + list(self.supports)
+
+    def raycaster(self) -> Raycaster:
+        if self._raycaster is None:
+            self._raycaster = Raycaster(self.mesh_list())
+        return self._raycaster
+
+    def instance_of_geometry(self, geometry: np.ndarray) -> np.ndarray:
+        """Geometry index -> instance id (objects 0..n-1; supports and misses -1), int16."""
+        g = np.asarray(geometry)
+        return np.where((g >= 0) & (g < len(self.objects)), g, -1).astype(np.int16)
+
+
+def table_mesh(centre_xy: np.ndarray, top_z: float) -> tuple[np.ndarray, np.ndarray]:
+    """A box slab with its top face at ``top_z`` (base frame), centred at ``centre_xy``."""
+    hx, hy = TABLE_SIZE_M[0] / 2, TABLE_SIZE_M[1] / 2
+    z0, z1 = top_z - TABLE_THICKNESS_M, top_z
+    corners = np.array(
+        [[x, y, z] for z in (z0, z1) for y in (-hy, hy) for x in (-hx, hx)], np.float64
+    )
+    corners[:, :2] += centre_xy
+    faces = np.array(
+        [
+            [0, 2, 1], [1, 2, 3], [4, 5, 6], [5, 7, 6], [0, 1, 4], [1, 5, 4],
+            [2, 6, 3], [3, 6, 7], [0, 4, 2], [2, 4, 6], [1, 3, 5], [3, 7, 5],
+        ],
+        np.int32,
+    )
+    return corners, faces
+
+
+class _Dropper:
+    """Drops objects one by one onto what is already there (see module docstring)."""
+
+    def __init__(self, supports: list[tuple[np.ndarray, np.ndarray]], rng: np.random.Generator):
+        self.rng = rng
+        self.meshes = list(supports)
+        self.samples = [
+            sample_surface(v, f, DROP_SAMPLE_SPACING_M, MAX_DROP_SAMPLES, rng) for v, f in supports
+        ]
+
+    def drop(self, vertices_m: np.ndarray, faces: np.ndarray, local_samples: np.ndarray,
+             T_start: np.ndarray) -> float | None:
+        """How far (metres) the object at ``T_start`` falls before touching; None = never."""
+        R, t = T_start[:3, :3], T_start[:3, 3]
+        verts = vertices_m @ R.T + t
+        own = local_samples @ R.T + t
+        down = np.tile([0.0, 0.0, -1.0], (len(own), 1))
+        hits = Raycaster(self.meshes).cast(own, down)
+        fall = float(np.min(hits.t[hits.geometry != NO_HIT], initial=np.inf))
+        lo, hi = verts[:, :2].min(axis=0), verts[:, :2].max(axis=0)
+        below = np.vstack(self.samples)
+        inside = np.all((below[:, :2] >= lo) & (below[:, :2] <= hi), axis=1)
+        if np.any(inside):
+            up = np.tile([0.0, 0.0, 1.0], (int(inside.sum()), 1))
+            hits_up = Raycaster([(verts, faces)]).cast(below[inside], up)
+            fall = min(fall, float(np.min(hits_up.t[hits_up.geometry != NO_HIT], initial=np.inf)))
+        return None if not np.isfinite(fall) else fall
+
+    def add(self, vertices_m: np.ndarray, faces: np.ndarray, local_samples: np.ndarray,
+            T: np.ndarray) -> None:
+        R, t = T[:3, :3], T[:3, 3]
+        self.meshes.append((vertices_m @ R.T + t, faces))
+        self.samples.append(local_samples @ R.T + t)
+
+    def top_z(self) -> float:
+        return float(max(v[:, 2].max() for v, _ in self.meshes))
+
+
+def _resting_pose(asset: ObjectAsset, rng: np.random.Generator) -> np.ndarray:
+    """A stable pose (drawn by probability) with a random yaw: (4, 4), lowest point z = 0."""
+    transforms, probs = asset.stable_poses()
+    k = int(rng.choice(len(probs), p=probs))
+    return _rot_z(rng.uniform(0, 2 * np.pi)) @ transforms[k]
+
+
+def _place_objects(
+    object_ids: list[str],
+    catalog: ObjectCatalog,
+    dropper: _Dropper,
+    centre_xy: np.ndarray,
+    spread_xy: np.ndarray,
+    support_z: float,
+    rng: np.random.Generator,
+) -> list[PlacedObject]:
+    placed: list[PlacedObject] = []
+    for object_id in object_ids:
+        asset = catalog.get(object_id)
+        local = sample_surface(
+            asset.vertices_m, asset.faces, DROP_SAMPLE_SPACING_M, MAX_DROP_SAMPLES, rng
+        )
+        for _ in range(PLACEMENT_TRIES):
+            pose = _resting_pose(asset, rng)
+            # Keep the centre of mass over the chosen spot.
+            com_xy = (pose[:3, :3] @ asset.com_m + pose[:3, 3])[:2]
+            xy = centre_xy + rng.uniform(-1.0, 1.0, 2) * spread_xy - com_xy
+            z0 = dropper.top_z() + DROP_CLEARANCE_M
+            T = _translation(np.array([xy[0], xy[1], z0])) @ pose
+            fall = dropper.drop(asset.vertices_m, asset.faces, local, T)
+            if fall is None:
+                continue
+            T = _translation(np.array([0.0, 0.0, -fall])) @ T
+            top = (asset.vertices_m @ T[:3, :3].T + T[:3, 3])[:, 2].max()
+            if top - support_z > MAX_STACK_HEIGHT_M:
+                continue
+            dropper.add(asset.vertices_m, asset.faces, local, T)
+            placed.append(PlacedObject(asset, T))
+            break
+    return placed
+
+
+def _workspace(objects: list[PlacedObject], support_z: float, rng: np.random.Generator):
+    verts = np.vstack([o.vertices_base_m for o in objects])
+    margin = rng.uniform(*WORKSPACE_MARGIN_RANGE_M)
+    lo = np.array([*(verts[:, :2].min(axis=0) - margin), support_z - WORKSPACE_BELOW_M])
+    hi = np.array([*(verts[:, :2].max(axis=0) + margin), verts[:, 2].max() + WORKSPACE_ABOVE_M])
+    return lo, hi
+
+
+def make_scene(
+    scene_id: str,
+    kind: str,
+    pool: list[str],
+    catalog: ObjectCatalog,
+    rng: np.random.Generator,
+    presets: tuple[SensorPreset, ...] = SENSOR_PRESETS,
+) -> Scene:
+    """A random scene of ``kind`` ("single", "clutter" or "mixed") from objects in ``pool``.
+
+    Draws, in order: the concrete kind and support, table height and scene centre, the
+    objects (with replacement from ``pool``), their drops, the sensor and the camera.
+    A clutter scene keeps at least one object even if others could not be placed.
+    """
+    if kind not in KINDS:
+        raise ValueError(f"kind must be one of {KINDS}, got {kind!r}")
+    if kind == "mixed":
+        kind = "single" if rng.random() < MIXED_SINGLE_FRACTION else "clutter"
+    support = "table"
+    if kind == "clutter" and catalog.has_bin and rng.random() < BIN_FRACTION:
+        support = "bin"
+    table_z = rng.uniform(*TABLE_HEIGHT_RANGE_M)
+    centre_xy = np.array([rng.uniform(*SCENE_CENTRE_X_RANGE_M), rng.uniform(*SCENE_CENTRE_Y_RANGE_M)])
+    supports = [table_mesh(centre_xy, table_z)]
+    if kind == "single":
+        object_ids = [pool[int(rng.integers(len(pool)))]]
+        spread = np.zeros(2)
+    else:
+        n = int(rng.integers(CLUTTER_OBJECTS_RANGE[0], CLUTTER_OBJECTS_RANGE[1] + 1))
+        object_ids = [pool[int(i)] for i in rng.integers(len(pool), size=n)]
+        spread = np.full(2, rng.uniform(*CLUTTER_RADIUS_RANGE_M))
+    if support == "bin":
+        tote = catalog.bin()
+        T_bin = _translation(
+            np.array([centre_xy[0], centre_xy[1], table_z - tote.vertices_m[:, 2].min()])
+        ) @ _rot_z(rng.uniform(0, 2 * np.pi))
+        supports.append((tote.vertices_m @ T_bin[:3, :3].T + T_bin[:3, 3], tote.faces))
+        half = BIN_INTERIOR_FRACTION * tote.extents_m[:2] / 2
+        # Drop in the bin's own axes: rotate the spread box by the bin's yaw (use the
+        # inscribed square of the rotated box so drops stay inside in any yaw).
+        spread = np.full(2, half.min())
+    dropper = _Dropper(supports, rng)
+    objects = _place_objects(object_ids, catalog, dropper, centre_xy, spread, table_z, rng)
+    if not objects:
+        raise RuntimeError(f"{scene_id}: no object could be placed")
+    preset = presets[int(rng.integers(len(presets)))]
+    intrinsics = preset.intrinsics(rng)
+    target = np.array([*centre_xy, table_z + 0.5 * (dropper.top_z() - table_z)])
+    if support == "bin":
+        target[2] = table_z + 0.05
+    T_base_cam = random_camera_pose(target, rng)
+    return Scene(
+        scene_id=scene_id,
+        kind=kind,
+        support=support,
+        objects=objects,
+        supports=supports,
+        support_top_z_m=float(table_z),
+        preset=preset,
+        intrinsics=intrinsics,
+        T_base_cam=T_base_cam,
+        workspace_base_m=_workspace(objects, table_z, rng),
+    )
