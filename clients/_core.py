@@ -68,6 +68,10 @@ RETRY_STATUSES: frozenset[int] = frozenset({408, 429, 503})
 #: Longest excerpt of a non-JSON error body quoted in an exception message.
 MAX_ERROR_TEXT_CHARS = 500
 
+#: zlib level of PNG depth: level 1 encodes a 640x480 frame about 3x faster than
+#: Pillow's default 6 for ~20 % more bytes, a good trade on a robot's LAN.
+PNG_COMPRESS_LEVEL = 1
+
 #: Value written into the 16-bit PNG of a mask for "may be grasped".
 MASK_ON_VALUE = np.iinfo(np.uint16).max
 
@@ -117,7 +121,7 @@ def encode_png16(image_u16: np.ndarray) -> bytes:
     """Encode a (H, W) uint16 array as a 16-bit grayscale PNG."""
     little_endian = np.ascontiguousarray(image_u16, dtype="<u2")
     buffer = io.BytesIO()
-    Image.fromarray(little_endian).save(buffer, format="PNG")
+    Image.fromarray(little_endian).save(buffer, format="PNG", compress_level=PNG_COMPRESS_LEVEL)
     return buffer.getvalue()
 
 
@@ -155,6 +159,7 @@ def encode_depth(
         The ``depth`` field of the request.
     """
     image = _as_image_2d(depth, "depth")
+    dtype: Literal["uint16", "float32"]
     if image.dtype.kind == "f":
         depth_m = image.astype(np.float32)
         if scale is not None and scale != 1.0:
@@ -366,6 +371,16 @@ class PredictKwargs(TypedDict, total=False):
 def serialize_request(request: PredictRequest) -> bytes:
     """JSON bytes of a request; unset optional fields are left out (server defaults)."""
     return request.model_dump_json(exclude_none=True).encode("utf-8")
+
+
+def encode_predict_body(
+    depth: Any,
+    intrinsics: Intrinsics | Mapping[str, Any],
+    camera_to_base: Any = None,
+    **options: Any,
+) -> bytes:
+    """:func:`build_predict_request` then :func:`serialize_request`: the JSON bytes to POST."""
+    return serialize_request(build_predict_request(depth, intrinsics, camera_to_base, **options))
 
 
 def build_headers(

@@ -1,4 +1,4 @@
-"""``AsyncGraspClient``: the asyncio shell over ``httpx.AsyncClient``.
+"""``AsyncGraspClient``: the async shell over ``httpx.AsyncClient`` (asyncio or trio, via anyio).
 
 All decisions (request body, headers, error mapping, retry schedule) live in
 ``clients._core``; this module only sends, sleeps and closes, awaiting each.
@@ -6,7 +6,7 @@ All decisions (request body, headers, error mapping, retry schedule) live in
 
 from __future__ import annotations
 
-import asyncio
+import functools
 import logging
 import os
 import time
@@ -14,6 +14,8 @@ from collections.abc import Awaitable, Callable, Mapping
 from types import TracebackType
 from typing import Any, Unpack
 
+import anyio
+import anyio.to_thread
 import httpx
 import numpy as np
 
@@ -26,7 +28,7 @@ logger = logging.getLogger(__name__)
 
 
 class AsyncGraspClient:
-    """Asyncio client of the grasp service; the same API as ``GraspClient``, awaited.
+    """Async client of the grasp service; the same API as ``GraspClient``, awaited.
 
     Args:
         base_url: service root, e.g. ``"http://robot-pc:8000"``; default
@@ -54,7 +56,7 @@ class AsyncGraspClient:
         headers: Mapping[str, str] | None = None,
         transport: httpx.AsyncBaseTransport | None = None,
         rng: np.random.Generator | None = None,
-        sleep: Callable[[float], Awaitable[None]] = asyncio.sleep,
+        sleep: Callable[[float], Awaitable[None]] = anyio.sleep,
         clock: Callable[[], float] = time.monotonic,
     ) -> None:
         self.config = _core.ClientConfig.resolve(
@@ -166,13 +168,13 @@ class AsyncGraspClient:
             APIError: a subclass per status (``ValidationError`` for 422, ...).
             APIConnectionError: the service could not be reached, after retries.
         """
-        request = _core.build_predict_request(depth, intrinsics, camera_to_base, **options)
-        response = await self._send(
-            "POST",
-            _core.PREDICT_PATH,
-            content=_core.serialize_request(request),
-            request_id=request_id,
+        # Encoding a frame takes milliseconds of CPU; keep it off the event loop.
+        body = await anyio.to_thread.run_sync(
+            functools.partial(
+                _core.encode_predict_body, depth, intrinsics, camera_to_base, **options
+            )
         )
+        response = await self._send("POST", _core.PREDICT_PATH, content=body, request_id=request_id)
         return _core.parse_predict_response(_core.checked(response))
 
     async def health(self) -> HealthResponse:

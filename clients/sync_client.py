@@ -165,13 +165,8 @@ class GraspClient:
             APIError: a subclass per status (``ValidationError`` for 422, ...).
             APIConnectionError: the service could not be reached, after retries.
         """
-        request = _core.build_predict_request(depth, intrinsics, camera_to_base, **options)
-        response = self._send(
-            "POST",
-            _core.PREDICT_PATH,
-            content=_core.serialize_request(request),
-            request_id=request_id,
-        )
+        body = _core.encode_predict_body(depth, intrinsics, camera_to_base, **options)
+        response = self._send("POST", _core.PREDICT_PATH, content=body, request_id=request_id)
         return _core.parse_predict_response(_core.checked(response))
 
     def health(self) -> HealthResponse:
