@@ -7,8 +7,10 @@ files once per session.
 
 from __future__ import annotations
 
+import asyncio
 import importlib.util
 import sys
+from collections.abc import Iterable
 from pathlib import Path
 from types import ModuleType
 
@@ -47,3 +49,22 @@ def pin_constraints() -> ModuleType:
 @pytest.fixture(scope="session")
 def load_benchmark() -> ModuleType:
     return load_module("ops_load_benchmark", REPO_ROOT / "benchmarks" / "load.py")
+
+
+def _asgi_statuses(app, paths: Iterable[str]) -> dict[str, int]:
+    """Status of ``GET path`` for each path, through the app with its lifespan run."""
+    import httpx
+
+    async def fetch() -> dict[str, int]:
+        async with app.router.lifespan_context(app):
+            transport = httpx.ASGITransport(app=app)
+            async with httpx.AsyncClient(transport=transport, base_url="http://ops") as client:
+                return {path: (await client.get(path)).status_code for path in paths}
+
+    return asyncio.run(fetch())
+
+
+@pytest.fixture(scope="session")
+def asgi_statuses():
+    """``asgi_statuses(app, paths)``: status of ``GET path`` through the app, lifespan run."""
+    return _asgi_statuses

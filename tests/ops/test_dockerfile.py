@@ -228,10 +228,13 @@ def test_entrypoint_is_the_package_console_script_serving_on_all_interfaces(stag
     assert port in exposed
 
 
-def test_healthcheck_probes_healthz_on_the_served_port(stages):
+def test_healthcheck_probes_healthz_on_the_served_port(stages, asgi_statuses):
     runtime = stages[-1]
     (healthcheck,) = runtime.of("HEALTHCHECK")
     assert "/healthz" in healthcheck.arguments
+    app_module = pytest.importorskip("service.api.app", reason="service extra not installed")
+    settings = pytest.importorskip("service.settings").Settings()
+    assert asgi_statuses(app_module.create_app(settings), ["/healthz"]) == {"/healthz": 200}
     assert "--interval=" in healthcheck.arguments and "--timeout=" in healthcheck.arguments
     command = runtime.of("CMD")[-1].exec_form()
     port = command[command.index("--port") + 1]

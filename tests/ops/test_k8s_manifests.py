@@ -168,15 +168,14 @@ def test_probes_point_at_the_health_and_readiness_routes(container):
     assert container["startupProbe"]["httpGet"]["path"] == "/healthz"
 
 
-def test_probed_paths_are_routes_of_the_app(container):
-    app_module = pytest.importorskip("service.api.app", reason="service.api.app not written yet")
-    settings = _settings_class()
-    app = app_module.create_app(settings())
-    routes = {getattr(route, "path", None) for route in app.routes}
+def test_probed_paths_answer_200_from_the_app(container, deployment, asgi_statuses):
+    # Through the real app (lifespan included), so a renamed route fails here.
+    app_module = pytest.importorskip("service.api.app", reason="service extra not installed")
     paths = {container[p]["httpGet"]["path"] for p in ("startupProbe", "readinessProbe",
                                                        "livenessProbe")}
-    annotations_path = "/metrics"
-    assert paths | {annotations_path} <= routes
+    paths.add(deployment["spec"]["template"]["metadata"]["annotations"]["prometheus.io/path"])
+    statuses = asgi_statuses(app_module.create_app(_settings_class()()), sorted(paths))
+    assert statuses == dict.fromkeys(sorted(paths), 200)
 
 
 # --------------------------------------------------------- resources and security
