@@ -16,7 +16,8 @@ COLUMN_GAP = "  "
 
 
 def _vector(values: Sequence[float], decimals: int) -> str:
-    return " ".join(f"{v:+.{decimals}f}" for v in values)
+    # Adding 0.0 after rounding turns -0.0 into 0.0, so tiny negatives print as +0.000.
+    return " ".join(f"{round(v, decimals) + 0.0:+.{decimals}f}" for v in values)
 
 
 def format_columns(

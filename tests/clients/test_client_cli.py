@@ -236,3 +236,10 @@ def test_read_depth_reads_16_bit_png_and_npy_and_float_tiff(tmp_path, scene):
     tiff = tmp_path / "d.tiff"
     Image.fromarray(depth_mm.astype(np.float32) / 1000).save(tiff)
     np.testing.assert_allclose(read_depth(tiff), depth_mm / 1000, rtol=1e-6)
+
+
+def test_table_prints_tiny_negative_components_without_a_minus_sign():
+    text = format_grasp_table(_result([grasp_json(0, 0.5, [-1e-9, 0.25, 1.0], (1, 2),
+                                                  (-0.0, 0.0, -1.0))]))
+    row = text.splitlines()[2]
+    assert "+0.000 +0.250 +1.000" in row and "+0.000 +0.000 -1.000" in row
