@@ -29,10 +29,12 @@ import signal
 import socket
 import subprocess
 import sys
+import tempfile
 import time
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import IO
 
 import httpx
 import numpy as np
@@ -65,6 +67,7 @@ DEFAULT_REQUEST_TIMEOUT_S = 60.0
 SERVER_READY_TIMEOUT_S = 120.0
 SERVER_STOP_TIMEOUT_S = 45.0
 READY_POLL_S = 0.2
+LOG_TAIL_CHARS = 4000
 MS_PER_S = 1000.0
 HTTP_OK = 200
 HTTP_UNAVAILABLE = 503
@@ -329,28 +332,32 @@ def rss_mib(pid: int) -> tuple[float | None, float | None]:
 class LocalServer:
     url: str
     process: subprocess.Popen[bytes]
+    log: IO[bytes]  # the server's stdout and stderr
 
     @property
     def pid(self) -> int:
         return self.process.pid
 
-
-def _output_tail(process: subprocess.Popen[bytes], limit: int = 4000) -> str:
-    assert process.stdout is not None
-    return process.stdout.read().decode(errors="replace")[-limit:]
+    def log_tail(self, limit: int = LOG_TAIL_CHARS) -> str:
+        """The last ``limit`` characters the server wrote."""
+        self.log.flush()
+        self.log.seek(0)
+        return self.log.read().decode(errors="replace")[-limit:]
 
 
 def wait_ready(url: str, process: subprocess.Popen[bytes] | None = None,
-               timeout_s: float = SERVER_READY_TIMEOUT_S) -> None:
+               timeout_s: float = SERVER_READY_TIMEOUT_S, log: IO[bytes] | None = None) -> None:
     """Poll ``/readyz`` until it answers 200; raise if ``process`` exits or time runs out."""
     deadline = time.monotonic() + timeout_s
     last = "no answer"
     with httpx.Client(base_url=url, timeout=2.0, trust_env=False) as client:
         while time.monotonic() < deadline:
             if process is not None and process.poll() is not None:
-                raise RuntimeError(
-                    f"server exited with {process.returncode}:\n{_output_tail(process)}"
-                )
+                tail = ""
+                if log is not None:
+                    log.seek(0)
+                    tail = log.read().decode(errors="replace")[-LOG_TAIL_CHARS:]
+                raise RuntimeError(f"server exited with {process.returncode}:\n{tail}")
             try:
                 response = client.get(READY_PATH)
                 if response.status_code == HTTP_OK:
@@ -379,35 +386,35 @@ def local_server(
         key = name if name.startswith(ENV_PREFIX) else ENV_PREFIX + name.upper()
         env[key] = str(value)
     env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(REPO_ROOT), env.get("PYTHONPATH")]))
-    listener = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
-    try:
-        listener.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        listener.bind((LOOPBACK, 0))
-        listener.listen(socket.SOMAXCONN)
-        port = listener.getsockname()[1]
-        fd = listener.fileno()
-        os.set_inheritable(fd, True)
-        process = subprocess.Popen(
-            [sys.executable, "-c", _LAUNCHER, str(fd), log_level],
-            pass_fds=(fd,), env=env, cwd=REPO_ROOT,
-            stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-        )
-    finally:
-        listener.close()  # the child holds its own copy
-    server = LocalServer(url=f"http://{LOOPBACK}:{port}", process=process)
-    try:
-        wait_ready(server.url, process, ready_timeout_s)
-        yield server
-    finally:
-        if process.poll() is None:
-            process.send_signal(signal.SIGTERM)
-            try:
-                process.wait(timeout=SERVER_STOP_TIMEOUT_S)
-            except subprocess.TimeoutExpired:
-                process.kill()
-                process.wait()
-        if process.stdout is not None:
-            process.stdout.close()
+    # A file, not a pipe, for the server's output: nobody reads it while the load runs,
+    # and a full pipe would block the server's logging, and so the server.
+    with tempfile.TemporaryFile() as log:
+        listener = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+        try:
+            listener.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            listener.bind((LOOPBACK, 0))
+            listener.listen(socket.SOMAXCONN)
+            port = listener.getsockname()[1]
+            fd = listener.fileno()
+            os.set_inheritable(fd, True)
+            process = subprocess.Popen(
+                [sys.executable, "-c", _LAUNCHER, str(fd), log_level],
+                pass_fds=(fd,), env=env, cwd=REPO_ROOT, stdout=log, stderr=subprocess.STDOUT,
+            )
+        finally:
+            listener.close()  # the child holds its own copy
+        server = LocalServer(url=f"http://{LOOPBACK}:{port}", process=process, log=log)
+        try:
+            wait_ready(server.url, process, ready_timeout_s, log)
+            yield server
+        finally:
+            if process.poll() is None:
+                process.send_signal(signal.SIGTERM)
+                try:
+                    process.wait(timeout=SERVER_STOP_TIMEOUT_S)
+                except subprocess.TimeoutExpired:
+                    process.kill()
+                    process.wait()
 
 
 # --------------------------------------------------------------------------- CLI
