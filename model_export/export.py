@@ -534,8 +534,8 @@ _STATE_KEYS = ("net", "model", "model_state", "state_dict")
 _TRAIN_MODULE_PREFIX = "net."
 #: Evaluation JSON files looked for beside a checkpoint, in order.
 EVALUATION_FILES = ("evaluation.json", "eval.json", "metrics.json")
-#: Dataset card files looked for in a data root, in order.
-DATASET_CARD_FILES = ("card.json", "dataset_card.json", "CARD.json")
+#: The dataset card of a data root (``model_export.dataset.card.CARD_FILE``).
+DATASET_CARD_FILE = "dataset.json"
 
 
 def _network_state(checkpoint: dict[str, Any]) -> dict[str, torch.Tensor]:
@@ -597,18 +597,30 @@ def _training_facts(checkpoint: dict[str, Any]) -> dict[str, Any]:
 
 
 def _describe_dataset(card: dict[str, Any] | None, data_root: Path | None, split: str) -> str:
+    """The model card's "Data" section from the dataset card."""
     if card is None:
-        if data_root is None:
-            return "No dataset was given at export; parity ran on synthetic clouds."
-        return f"Scenes under `{data_root.name}` (split `{split}` for parity); no dataset card found."
-    lines = ["Synthetic scenes rendered and labelled by this project's data engine "
-             "(model_export: objects, scenes, render, labels)."]
-    for key in sorted(card):
-        value = card[key]
-        if isinstance(value, str | int | float | bool):
-            lines.append(f"- {key}: {value}")
-        elif isinstance(value, dict) and all(isinstance(v, int | float) for v in value.values()):
-            lines.append(f"- {key}: " + ", ".join(f"{k} {v}" for k, v in sorted(value.items())))
+        where = f"`{data_root.name}`" if data_root is not None else "an unrecorded dataset"
+        return (f"Scenes from {where}; no dataset card was found, so the data is not described "
+                "here. Parity ran on " + ("that dataset." if data_root else "synthetic clouds."))
+    lines = [
+        f"{card.get('name', 'synthetic scenes')} (generator {card.get('generator_version', '?')}, "
+        f"seed {card.get('seed', '?')}, split seed {card.get('split_seed', '?')}): scenes "
+        "rendered and labelled by this project's data engine (procedural and mesh objects on "
+        "tables and in bins, ray-cast depth with a sensor noise model, analytic suction labels "
+        "from the service's seal/wrench/collision scorer on the true meshes).",
+        "",
+        f"- {card.get('num_points', '?')} points per scene; cup radius "
+        f"{card.get('cup_radius_m', '?')} m; label positive when quality >= "
+        f"{card.get('positive_threshold', '?')}",
+        f"- held-out object families (val/test only): "
+        f"{', '.join(card.get('held_out_families', [])) or 'none'}; splits are by object",
+    ]
+    for name, info in sorted((card.get("splits") or {}).items()):
+        kinds = ", ".join(f"{k} {v}" for k, v in sorted((info.get("scene_kinds") or {}).items()))
+        positives = info.get("positive_fraction")
+        share = f", {positives:.1%} positive points" if isinstance(positives, float) else ""
+        lines.append(f"- {name}: {info.get('num_scenes', '?')} scenes ({kinds}){share}")
+    lines.append(f"- parity scenes: split `{split}`")
     return "\n".join(lines)
 
 
@@ -642,11 +654,14 @@ def export_checkpoint(
     scenes: list[ParityScene] | None = None
     source = "synthetic"
     root = Path(data_root) if data_root is not None else None
+    if root is None and (Path(cfg.data.root) / DATASET_CARD_FILE).is_file():
+        root = Path(cfg.data.root)  # the run's own data, relative to the working directory
     if root is not None:
-        card_path = _first_existing(root, DATASET_CARD_FILES)
-        if card_path is not None:
+        card_path = root / DATASET_CARD_FILE
+        if card_path.is_file():
             card_sha = sha256_file(card_path)
             card = json.loads(card_path.read_text(encoding="utf-8"))
+    if data_root is not None:
         from model_export.dataset import ShardDataset
 
         scenes = scenes_from_records(ShardDataset(root, split), num_points, parity_scenes)
@@ -680,8 +695,8 @@ def export_checkpoint(
         preprocess=preprocess,
         cup_radius_m=float(recorded("cup_radius_m") or DEFAULT_CUP_RADIUS_M),
         positive_threshold=float(cfg.classifier.decision_threshold),
-        label_quality_threshold=(float(recorded("quality_threshold"))
-                                 if recorded("quality_threshold") is not None else None),
+        label_quality_threshold=(float(card["positive_threshold"])
+                                 if card and "positive_threshold" in card else None),
         training_config=cfg.to_dict(),
         name=name,
         version=version,

@@ -14,31 +14,16 @@ from __future__ import annotations
 
 import logging
 import time
-from dataclasses import dataclass
-
 import numpy as np
 
 from service.geometry.preprocess import Cloud, PreprocessParams, sample_network_input
 from service.inference.manifest import ModelBundle
+from service.policies import PolicyCandidates
 from service.types import ModelIdentity
 
 logger = logging.getLogger(__name__)
 
 POLICY_NAME = "learned"
-
-
-@dataclass(frozen=True)
-class LearnedCandidates:
-    """Candidates of one cloud: rows of the cloud, their scores, best first.
-
-    ``indices`` (K,) int64 into the cloud given to ``LearnedPolicy.candidates``, unique;
-    ``scores`` (K,) float32 in [0, 1], descending; ``num_points`` is how many points
-    reached the network (0 for an empty cloud).
-    """
-
-    indices: np.ndarray
-    scores: np.ndarray
-    num_points: int
 
 
 def unique_best(indices: np.ndarray, scores: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -84,8 +69,11 @@ class LearnedPolicy:
                 manifest.name, self.preprocess_params.num_points, self.num_points,
             )
 
-    def candidates(self, cloud: Cloud, timings: dict[str, float] | None = None) -> LearnedCandidates:
+    def candidates(self, cloud: Cloud, timings: dict[str, float] | None = None) -> PolicyCandidates:
         """Run the network on ``cloud`` (any size) and return its deduplicated picks.
+
+        ``indices`` are unique rows of ``cloud``, best first, with ``scores`` in [0, 1];
+        ``num_points`` is how many distinct points reached the network.
 
         ``timings``, when given, receives "sample" (FPS of the network input) and
         "inference" (onnxruntime) in milliseconds.
@@ -93,7 +81,7 @@ class LearnedPolicy:
         timings = timings if timings is not None else {}
         if len(cloud) == 0:
             empty = np.empty(0, dtype=np.int64)
-            return LearnedCandidates(empty, np.empty(0, dtype=np.float32), 0)
+            return PolicyCandidates(empty, np.empty(0, dtype=np.float32), 0)
         start = time.perf_counter()
         input_rows = sample_network_input(cloud, self.num_points)
         points_m = cloud.points_base_m[input_rows]
@@ -106,4 +94,4 @@ class LearnedPolicy:
 
         picked_rows = input_rows[output.sample_indices]
         rows, scores = unique_best(picked_rows, np.clip(output.sample_scores, 0.0, 1.0))
-        return LearnedCandidates(rows, scores, min(len(cloud), self.num_points))
+        return PolicyCandidates(rows, scores, min(len(cloud), self.num_points))
