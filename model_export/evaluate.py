@@ -1,0 +1,313 @@
+"""Evaluation of trained checkpoints with the thesis's metrics (METHOD.md §6), side by
+side with the service's analytic policy on the same scenes.
+
+Rows (one per method):
+* ``<name>/classifier``: the per-point classifier alone, points ranked by score, its
+  top-M (M of the run) as the "sampled" set;
+* ``<name>/sampler``: the learned sampler's picks, ranked by the classifier's score;
+* ``<name>/sampler@U``: the same picks cut to their first U distinct points, U the
+  smallest mean unique count of all samplers evaluated together (the thesis's fair
+  comparison at an equal number of unique points);
+* ``analytic``: the service's analytic policy on the scene's depth image;
+* ``<name>/single_point``: the single-point scorer on fixed balanced candidates.
+
+The analytic policy picks points of its own cloud; each pick is judged by the label
+of the nearest network input point (the snap distance is reported).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from model_export import metrics as M
+from model_export.config import TrainConfig
+from model_export.nets.grasp_net import GraspTrainModule
+from model_export.train_data import SceneSource, collate, draw_candidates, positive_threshold
+
+logger = logging.getLogger(__name__)
+
+#: Scenes per forward pass during evaluation.
+EVAL_BATCH = 4
+#: Pick success is reported after this many attempts too (the service's fallback).
+FALLBACK_ATTEMPTS = 3
+#: Top-k distance is reported for these k.
+TOP_K = (1, 5)
+#: Seed of the single-point candidates drawn for evaluation.
+SINGLE_POINT_EVAL_SEED = 12345
+
+
+@dataclass
+class MethodAccumulator:
+    """Per-scene metric values of one method, reduced by ``summary``."""
+
+    counts: M.ClassificationCounts = field(default_factory=M.ClassificationCounts)
+    per_scene: dict[str, list[float]] = field(default_factory=dict)
+
+    def add(self, **values: float) -> None:
+        for key, value in values.items():
+            self.per_scene.setdefault(key, []).append(float(value))
+
+    def summary(self) -> dict[str, float]:
+        out: dict[str, float] = {}
+        if self.counts.total:
+            out.update(self.counts.as_dict())
+        for key, values in self.per_scene.items():
+            out[key] = M.nanmean(values)
+        out["scenes"] = float(max((len(v) for v in self.per_scene.values()), default=0))
+        return out
+
+
+def load_module(checkpoint_path: str | Path) -> tuple[GraspTrainModule, TrainConfig, dict]:
+    """The trained module (eval mode), its config and the raw checkpoint dict."""
+    checkpoint = torch.load(checkpoint_path, map_location="cpu", weights_only=False)
+    cfg = TrainConfig.from_dict(checkpoint["config"])
+    module = GraspTrainModule(cfg)
+    module.load_state_dict(checkpoint["model"])
+    return module.eval(), cfg, checkpoint
+
+
+def _ranking_metrics(acc: MethodAccumulator, points: np.ndarray, ranked: np.ndarray,
+                     quality: np.ndarray, labels: np.ndarray) -> None:
+    if not labels.any():
+        return
+    values = {f"top{k}_distance_m": M.top_k_distance(points, ranked, quality, k) for k in TOP_K}
+    values["pick_success_top1"] = M.pick_success(ranked, labels, 1)
+    values[f"pick_success_any_of_{FALLBACK_ATTEMPTS}"] = M.pick_success(ranked, labels,
+                                                                        FALLBACK_ATTEMPTS)
+    acc.add(**values)
+
+
+def _sample_metrics(acc: MethodAccumulator, points: np.ndarray, samples: np.ndarray,
+                    sample_scores: np.ndarray, quality: np.ndarray, labels: np.ndarray) -> None:
+    if not labels.any():
+        return
+    acc.add(coverage=M.coverage(points, samples, labels),
+            unique=M.unique_fraction(samples),
+            unique_count=float(len(np.unique(samples))),
+            mae_m=M.sample_mae_m(points, samples, labels),
+            score_mae=float(np.mean(np.abs(sample_scores - quality[samples]))))
+
+
+@dataclass
+class NetworkResult:
+    """Everything evaluated for one checkpoint."""
+
+    classifier: MethodAccumulator
+    sampler: MethodAccumulator | None
+    single_point: MethodAccumulator | None
+    pr_scores: np.ndarray
+    pr_labels: np.ndarray
+    #: Per scene (points, sampler picks in sampler order, labels), for the fair cut.
+    sampler_scenes: list[tuple[np.ndarray, np.ndarray, np.ndarray]]
+
+
+@torch.no_grad()
+def evaluate_network(module: GraspTrainModule, cfg: TrainConfig, source: SceneSource,
+                     max_scenes: int = 0) -> NetworkResult:
+    """Run the exported graph (``module.net``) and the single-point scorer over scenes."""
+    module.eval()
+    threshold = positive_threshold(source)
+    decision = cfg.classifier.decision_threshold
+    count = len(source) if max_scenes <= 0 else min(max_scenes, len(source))
+    classifier, sampler_acc = MethodAccumulator(), MethodAccumulator()
+    single = MethodAccumulator() if module.single_point is not None else None
+    pr_scores, pr_labels, sampler_scenes = [], [], []
+    rng = np.random.default_rng(SINGLE_POINT_EVAL_SEED)
+    for start in range(0, count, EVAL_BATCH):
+        scenes = [source[i] for i in range(start, min(start + EVAL_BATCH, count))]
+        batch = collate(scenes, threshold)
+        scores, samples, sample_scores = (t.numpy() for t in module.net(batch.points,
+                                                                        batch.normals))
+        for b in range(len(scenes)):
+            points = batch.points[b].numpy()
+            quality = batch.quality[b].numpy()
+            labels = batch.labels[b].numpy()
+            s = scores[b]
+            pr_scores.append(s)
+            pr_labels.append(labels)
+            classifier.counts = classifier.counts + M.ClassificationCounts.from_predictions(
+                s >= decision, labels)
+            ranked = np.argsort(-s, kind="stable")
+            _ranking_metrics(classifier, points, ranked, quality, labels)
+            m = cfg.num_samples
+            _sample_metrics(classifier, points, ranked[:m], s[ranked[:m]], quality, labels)
+            if module.net.sampler is not None:
+                picks, pick_scores = samples[b], sample_scores[b]
+                sampler_acc.counts = sampler_acc.counts + M.ClassificationCounts.from_predictions(
+                    pick_scores >= decision, labels[picks])
+                _ranking_metrics(sampler_acc, points, M.rank_by_score(picks, pick_scores),
+                                 quality, labels)
+                _sample_metrics(sampler_acc, points, picks, pick_scores, quality, labels)
+                sampler_scenes.append((points, picks, labels))
+        if single is not None:
+            cands = np.stack([draw_candidates(lab.numpy(), cfg.single_point.candidates_per_scene,
+                                              rng) for lab in batch.labels])
+            cands_t = torch.from_numpy(cands)
+            logits = module.single_point(batch.points, batch.normals, cands_t).numpy()
+            truth = np.take_along_axis(batch.labels.numpy(), cands, axis=1)
+            single.counts = single.counts + M.ClassificationCounts.from_predictions(
+                logits >= 0.0, truth)
+    return NetworkResult(classifier, sampler_acc if module.net.sampler is not None else None,
+                         single, np.concatenate(pr_scores), np.concatenate(pr_labels),
+                         sampler_scenes)
+
+
+def equal_unique_rows(results: dict[str, NetworkResult]) -> dict[str, dict[str, float]]:
+    """Coverage and MAE of every sampler over its first U distinct picks per scene, U the
+    smallest mean number of distinct picks among the samplers (at least 1)."""
+    samplers = {name: r for name, r in results.items() if r.sampler is not None}
+    if len(samplers) < 2:
+        return {}
+    unique_counts = [r.sampler.summary().get("unique_count", float("nan")) for r in samplers.values()]
+    u = max(1, int(np.floor(np.nanmin(unique_counts))))
+    rows = {}
+    for name, r in samplers.items():
+        acc = MethodAccumulator()
+        for points, picks, labels in r.sampler_scenes:
+            cut = M.first_unique(picks, u)
+            if labels.any():
+                acc.add(coverage=M.coverage(points, cut, labels),
+                        mae_m=M.sample_mae_m(points, cut, labels),
+                        unique_count=float(len(cut)))
+        rows[f"{name}/sampler@{u}"] = acc.summary()
+    return rows
+
+
+def analytic_baseline(source: SceneSource, max_scenes: int = 0) -> dict[str, float]:
+    """The service's analytic policy on each scene's depth image (see module docstring)."""
+    from service.geometry.camera import CameraIntrinsics
+    from service.geometry.preprocess import preprocess
+    from service.policies.analytic import AnalyticPolicy
+
+    policy = AnalyticPolicy()
+    threshold = positive_threshold(source)
+    acc = MethodAccumulator()
+    count = len(source) if max_scenes <= 0 else min(max_scenes, len(source))
+    snaps: list[float] = []
+    for i in range(count):
+        scene = source[i]
+        depth_mm = np.asarray(scene.depth_mm)
+        depth_m = depth_mm.astype(np.float32) / 1000.0
+        depth_m[depth_mm == 0] = np.nan
+        height, width = depth_m.shape
+        intrinsics = CameraIntrinsics.from_matrix(scene.K, width, height)
+        cloud = preprocess(depth_m, intrinsics, scene.T_base_cam, policy.preprocess_params)
+        points = np.asarray(scene.points_base_m, dtype=np.float64)
+        quality = np.asarray(scene.quality)
+        labels = (quality >= threshold) & ~np.asarray(scene.collision, bool)
+        if not labels.any():
+            continue
+        cands = policy.candidates(cloud)
+        if len(cands.indices) == 0:
+            acc.add(pick_success_top1=0.0, **{f"pick_success_any_of_{FALLBACK_ATTEMPTS}": 0.0})
+            continue
+        order = np.argsort(-np.asarray(cands.scores), kind="stable")
+        picked = cloud.points_base_m[np.asarray(cands.indices)[order]].astype(np.float64)
+        diff = picked[:, None, :] - points[None, :, :]
+        dist = np.sqrt((diff * diff).sum(-1))
+        nearest = dist.argmin(axis=1)
+        snaps.extend(dist[np.arange(len(nearest)), nearest][:FALLBACK_ATTEMPTS].tolist())
+        best = M.best_point_mask(quality)
+        values = {f"top{k}_distance_m": float(M.nearest_distance(picked[:k], points[best]).min())
+                  for k in TOP_K}
+        values["pick_success_top1"] = float(labels[nearest[0]])
+        values[f"pick_success_any_of_{FALLBACK_ATTEMPTS}"] = float(
+            labels[nearest[:FALLBACK_ATTEMPTS]].any())
+        acc.add(**values)
+    summary = acc.summary()
+    summary["snap_distance_m"] = M.nanmean(snaps)
+    return summary
+
+
+def network_rows(name: str, result: NetworkResult) -> dict[str, dict[str, float]]:
+    rows = {f"{name}/classifier": result.classifier.summary()}
+    _, _, ap = M.precision_recall_curve(result.pr_scores, result.pr_labels)
+    rows[f"{name}/classifier"]["average_precision"] = ap
+    if result.sampler is not None:
+        rows[f"{name}/sampler"] = result.sampler.summary()
+    if result.single_point is not None:
+        rows[f"{name}/single_point"] = result.single_point.summary()
+    return rows
+
+
+#: Columns of the markdown report, in order, with their display formats.
+REPORT_COLUMNS = (
+    ("accuracy", "{:.1%}"), ("precision", "{:.1%}"), ("recall", "{:.1%}"), ("f1", "{:.1%}"),
+    ("top1_distance_m", "{:.4f}"), ("top5_distance_m", "{:.4f}"), ("coverage", "{:.1%}"),
+    ("unique", "{:.1%}"), ("unique_count", "{:.1f}"), ("mae_m", "{:.4f}"),
+    ("pick_success_top1", "{:.1%}"), (f"pick_success_any_of_{FALLBACK_ATTEMPTS}", "{:.1%}"),
+    ("scenes", "{:.0f}"),
+)
+
+
+def markdown_table(rows: dict[str, dict[str, float]]) -> str:
+    header = "| method | " + " | ".join(c for c, _ in REPORT_COLUMNS) + " |"
+    lines = [header, "|---" * (len(REPORT_COLUMNS) + 1) + "|"]
+    for name, row in rows.items():
+        cells = []
+        for column, fmt in REPORT_COLUMNS:
+            value = row.get(column)
+            cells.append("–" if value is None or not np.isfinite(value) else fmt.format(value))
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def evaluate_checkpoints(checkpoints: Sequence[str | Path], data_root: str | None, split: str,
+                         out_dir: str | Path, max_scenes: int = 0,
+                         analytic: bool = True) -> dict[str, Any]:
+    """Evaluate checkpoints on one split; write ``evaluation.json``, ``report.md`` and
+    plots into ``out_dir`` and each model's own ``evaluation.json`` beside its checkpoint."""
+    from model_export.plots import plot_precision_recall, plot_bars
+    from model_export.train_data import open_source
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    results: dict[str, NetworkResult] = {}
+    rows: dict[str, dict[str, float]] = {}
+    source = None
+    for path in checkpoints:
+        module, cfg, checkpoint = load_module(path)
+        source = open_source(cfg, split, data_root)
+        name = _unique_name(cfg.name, results)
+        logger.info("evaluating %s (%s, step %s) on %d scenes", name, path,
+                    checkpoint.get("step"), len(source))
+        result = evaluate_network(module, cfg, source, max_scenes)
+        results[name] = result
+        own = network_rows(name, result)
+        rows.update(own)
+        beside = Path(path).parent / "evaluation.json"
+        beside.write_text(json.dumps({"split": split, "checkpoint": Path(path).name,
+                                      "rows": own}, indent=2, allow_nan=True) + "\n")
+    rows.update(equal_unique_rows(results))
+    has_depth = source is not None and len(source) > 0 and hasattr(source[0], "depth_mm")
+    if analytic and has_depth:
+        rows["analytic"] = analytic_baseline(source, max_scenes)
+    report = {"split": split, "checkpoints": [str(Path(c).name) for c in checkpoints],
+              "rows": rows}
+    (out_dir / "evaluation.json").write_text(json.dumps(report, indent=2) + "\n")
+    curves = {name: M.precision_recall_curve(r.pr_scores, r.pr_labels)[:2]
+              for name, r in results.items()}
+    plot_precision_recall(curves, out_dir / "precision_recall.png")
+    plot_bars(rows, ("pick_success_top1", f"pick_success_any_of_{FALLBACK_ATTEMPTS}"),
+              out_dir / "pick_success.png", "simulated pick success")
+    md = [f"# Evaluation on split `{split}`", "",
+          "Thesis metrics (METHOD.md §6); distances in metres.", "", markdown_table(rows), "",
+          "![precision-recall](precision_recall.png)", "", "![pick success](pick_success.png)",
+          ""]
+    (out_dir / "report.md").write_text("\n".join(md))
+    return report
+
+
+def _unique_name(name: str, taken: dict[str, Any]) -> str:
+    candidate, k = name, 2
+    while candidate in taken:
+        candidate, k = f"{name}-{k}", k + 1
+    return candidate

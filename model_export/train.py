@@ -1,0 +1,298 @@
+"""The training loop: checkpoints with exact resume, JSON-lines logs, a progress bar,
+PNG plots, fixed seeds, and DistributedDataParallel over gloo (``torchrun``).
+
+Everything random is a pure function of (seed, step, rank) - the batch order
+(``train_data.stream_indices``), the augmentation, the single-point candidates and the
+selection sampler's relaxation noise - so a run resumed from a checkpoint (model,
+optimiser, scheduler, step; RNG states are saved and restored too) continues exactly as
+the uninterrupted run would have.
+
+Output directory layout::
+
+    config.yaml           the typed config of the run
+    log.jsonl             {"kind": "train" | "val", "step": ..., ...} one per line
+    last.pt, best.pt      the latest checkpoint, the best by validation F1
+    step_000200.pt ...    the last ``KEEP_CHECKPOINTS`` periodic checkpoints
+    loss.png, precision_recall_val.png
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import os
+import random
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from torch.nn.parallel import DistributedDataParallel
+from tqdm import tqdm
+
+from model_export.config import OptimConfig, TrainConfig
+from model_export.evaluate import evaluate_network, network_rows
+from model_export.losses import total_loss
+from model_export.metrics import precision_recall_curve
+from model_export.nets.grasp_net import GraspTrainModule
+from model_export.nets.samplers import relaxation_bound
+from model_export.plots import plot_loss_curves, plot_precision_recall
+from model_export.train_data import (
+    SceneSource,
+    collate,
+    open_source,
+    positive_threshold,
+    step_rng,
+    stream_indices,
+)
+
+logger = logging.getLogger(__name__)
+
+#: Periodic checkpoints kept on disk (besides last.pt and best.pt).
+KEEP_CHECKPOINTS = 3
+CONFIG_FILE = "config.yaml"
+LOG_FILE = "log.jsonl"
+LAST_CHECKPOINT = "last.pt"
+BEST_CHECKPOINT = "best.pt"
+#: Independent random streams drawn per (step, rank).
+BATCH_STREAM, NOISE_STREAM = 0, 1
+#: Validation metric that picks best.pt.
+BEST_METRIC = "classifier_f1"
+
+
+@dataclass
+class TrainResult:
+    step: int
+    last_checkpoint: Path | None
+    best_checkpoint: Path | None
+    train_terms: dict[str, float] = field(default_factory=dict)
+    val_metrics: dict[str, float] = field(default_factory=dict)
+    mean_step_time_s: float = float("nan")
+
+
+def init_distributed() -> tuple[int, int, bool]:
+    """(rank, world size, whether this call created the process group) from torchrun's
+    environment; a plain process is rank 0 of 1."""
+    if dist.is_available() and dist.is_initialized():
+        return dist.get_rank(), dist.get_world_size(), False
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world <= 1:
+        return 0, 1, False
+    dist.init_process_group("gloo")
+    return dist.get_rank(), dist.get_world_size(), True
+
+
+def build_optimizer(params, cfg: OptimConfig) -> torch.optim.Optimizer:
+    if cfg.optimizer == "sgd":
+        return torch.optim.SGD(params, lr=cfg.lr, momentum=cfg.momentum,
+                               weight_decay=cfg.weight_decay)
+    if cfg.optimizer == "adamw":
+        return torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
+    return torch.optim.Adam(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
+
+
+def build_scheduler(optimizer: torch.optim.Optimizer, cfg: TrainConfig):
+    """Linear warm-up, then cosine decay to ``min_lr_ratio`` of the rate at ``steps``."""
+    warmup, total, floor = cfg.optim.warmup_steps, cfg.steps, cfg.optim.min_lr_ratio
+
+    def factor(step: int) -> float:
+        if step < warmup:
+            return (step + 1) / warmup
+        progress = min(1.0, (step - warmup) / max(1, total - warmup))
+        return floor + (1.0 - floor) * 0.5 * (1.0 + math.cos(math.pi * progress))
+
+    return torch.optim.lr_scheduler.LambdaLR(optimizer, factor)
+
+
+def _rng_states() -> dict[str, Any]:
+    return {"torch": torch.get_rng_state(), "numpy": np.random.get_state(),
+            "python": random.getstate()}
+
+
+def _restore_rng(states: dict[str, Any]) -> None:
+    torch.set_rng_state(states["torch"])
+    np.random.set_state(states["numpy"])
+    random.setstate(states["python"])
+
+
+def _card_facts(source: SceneSource) -> dict[str, Any]:
+    """What the export manifest takes from the dataset card, when it has it."""
+    card = getattr(source, "card", {}) or {}
+    facts: dict[str, Any] = {"quality_threshold": positive_threshold(source)}
+    if "cup_radius_m" in card:
+        facts["cup_radius_m"] = float(card["cup_radius_m"])
+    if isinstance(card.get("preprocess"), dict):
+        facts["preprocess"] = card["preprocess"]
+    return facts
+
+
+def save_checkpoint(path: Path, module: GraspTrainModule, optimizer, scheduler, cfg: TrainConfig,
+                    step: int, extra: dict[str, Any]) -> None:
+    """Atomically write a checkpoint (a temporary file renamed into place)."""
+    payload = {
+        "config": cfg.to_dict(),
+        "model": module.state_dict(),
+        "optimizer": optimizer.state_dict(),
+        "scheduler": scheduler.state_dict(),
+        "rng": _rng_states(),
+        "step": step,
+        **extra,
+    }
+    tmp = path.with_suffix(".tmp")
+    torch.save(payload, tmp)
+    os.replace(tmp, path)
+
+
+def validation_metrics(module: GraspTrainModule, cfg: TrainConfig, source: SceneSource
+                       ) -> tuple[dict[str, float], tuple[np.ndarray, np.ndarray]]:
+    """Flat validation metrics (``classifier_f1``, ``sampler_coverage``, ...) and the
+    pooled (scores, labels) for a precision-recall curve."""
+    result = evaluate_network(module, cfg, source, cfg.data.max_val_scenes)
+    flat = {}
+    for row, values in network_rows("val", result).items():
+        head = row.split("/", 1)[1]
+        for key, value in values.items():
+            flat[f"{head}_{key}"] = value
+    module.train()
+    return flat, (result.pr_scores, result.pr_labels)
+
+
+def _json_line(record: dict[str, Any]) -> str:
+    clean = {k: (None if isinstance(v, float) and not math.isfinite(v) else v)
+             for k, v in record.items()}
+    return json.dumps(clean)
+
+
+def train(cfg: TrainConfig, resume: str | Path | None = None,
+          train_source: SceneSource | None = None,
+          val_source: SceneSource | None = None) -> TrainResult:
+    """Train ``cfg`` to ``cfg.steps`` steps, resuming from ``resume`` (a checkpoint path,
+    or "auto" for ``output_dir/last.pt`` when it exists)."""
+    rank, world, created_group = init_distributed()
+    if cfg.num_threads:
+        torch.set_num_threads(cfg.num_threads)
+    elif world > 1:
+        torch.set_num_threads(max(1, (os.cpu_count() or 1) // world))
+    out_dir = Path(cfg.output_dir)
+    is_main = rank == 0
+    torch.manual_seed(cfg.seed)
+    module = GraspTrainModule(cfg)
+    optimizer = build_optimizer(module.parameters(), cfg.optim)
+    scheduler = build_scheduler(optimizer, cfg)
+    start_step, wall_time_s, best_value = 0, 0.0, -math.inf
+    if resume == "auto":
+        resume = out_dir / LAST_CHECKPOINT if (out_dir / LAST_CHECKPOINT).is_file() else None
+    if resume is not None:
+        checkpoint = torch.load(resume, map_location="cpu", weights_only=False)
+        saved = TrainConfig.from_dict(checkpoint["config"])
+        if saved.model_copy(update={"steps": cfg.steps}) != cfg:
+            logger.warning("resuming %s with a config that differs from the saved one", resume)
+        module.load_state_dict(checkpoint["model"])
+        optimizer.load_state_dict(checkpoint["optimizer"])
+        scheduler.load_state_dict(checkpoint["scheduler"])
+        _restore_rng(checkpoint["rng"])
+        start_step = int(checkpoint["step"])
+        wall_time_s = float(checkpoint.get("wall_time_s", 0.0))
+        best_value = float(checkpoint.get("best_value", -math.inf))
+        logger.info("resumed from %s at step %d", resume, start_step)
+    model = DistributedDataParallel(module) if world > 1 else module
+
+    train_source = train_source if train_source is not None else open_source(
+        cfg, cfg.data.train_split)
+    if val_source is None and is_main:
+        val_source = open_source(cfg, cfg.data.val_split)
+    threshold = positive_threshold(train_source)
+    facts = _card_facts(train_source)
+    if is_main:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        cfg.save(out_dir / CONFIG_FILE)
+    log_path = out_dir / LOG_FILE
+    n_points = cfg.backbone.num_points
+    candidates = cfg.single_point.candidates_per_scene if cfg.single_point.enabled else 0
+
+    result = TrainResult(step=start_step, last_checkpoint=None, best_checkpoint=None)
+    bar = tqdm(total=cfg.steps, initial=start_step, disable=not (is_main and cfg.progress_bar),
+               dynamic_ncols=True, desc=cfg.name)
+    step_times: list[float] = []
+    window_start, window_steps = time.perf_counter(), 0
+    module.train()
+    for step in range(start_step, cfg.steps):
+        t0 = time.perf_counter()
+        rng = step_rng(cfg.seed, step, rank, BATCH_STREAM)
+        indices = stream_indices(step, rank, world, cfg.batch_size, len(train_source), cfg.seed)
+        batch = collate([train_source[i] for i in indices], threshold, rng, cfg.data, candidates)
+        noise, gamma = None, 0.0
+        if cfg.sampler == "selection":
+            gamma = relaxation_bound(step, cfg.selection.relaxation_base,
+                                     cfg.selection.relaxation_decay_steps)
+            gen = torch.Generator().manual_seed(
+                int(step_rng(cfg.seed, step, rank, NOISE_STREAM).integers(2**62)))
+            noise = torch.rand(cfg.batch_size, cfg.selection.num_samples, n_points,
+                               generator=gen) * gamma
+        outputs = model(batch.points, batch.normals, noise, batch.candidates)
+        loss, terms = total_loss(outputs, batch.quality, batch.labels, cfg,
+                                 batch.candidate_labels)
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(module.parameters(), cfg.optim.grad_clip_norm)
+        optimizer.step()
+        scheduler.step()
+        done = step + 1
+        elapsed = time.perf_counter() - t0
+        wall_time_s += elapsed
+        step_times.append(elapsed)
+        window_steps += 1
+        result.step, result.train_terms = done, terms
+        bar.update(1)
+        bar.set_postfix(loss=f"{terms['loss']:.4f}")
+        final = done == cfg.steps
+        if is_main and (done % cfg.log_every == 0 or final):
+            record = {"kind": "train", "step": done, **terms,
+                      "lr": scheduler.get_last_lr()[0], "gamma": gamma,
+                      "step_time_s": (time.perf_counter() - window_start) / window_steps,
+                      "scenes_seen": done * cfg.batch_size * world}
+            with log_path.open("a") as fh:
+                fh.write(_json_line(record) + "\n")
+            window_start, window_steps = time.perf_counter(), 0
+        if is_main and (done % cfg.eval_every == 0 or final):
+            assert val_source is not None
+            val, (scores, labels) = validation_metrics(module, cfg, val_source)
+            result.val_metrics = val
+            with log_path.open("a") as fh:
+                fh.write(_json_line({"kind": "val", "step": done, **val}) + "\n")
+            value = val.get(BEST_METRIC, float("nan"))
+            precision, recall, _ = precision_recall_curve(scores, labels)
+            plot_precision_recall({f"step {done}": (precision, recall)},
+                                  out_dir / "precision_recall_val.png")
+            if math.isfinite(value) and value > best_value:
+                best_value = value
+                result.best_checkpoint = out_dir / BEST_CHECKPOINT
+                save_checkpoint(result.best_checkpoint, module, optimizer, scheduler, cfg, done,
+                                {**facts, "wall_time_s": wall_time_s, "best_value": best_value,
+                                 "metrics": val})
+        if done % cfg.checkpoint_every == 0 or final:
+            if is_main:
+                extra = {**facts, "wall_time_s": wall_time_s, "best_value": best_value,
+                         "scenes_seen": done * cfg.batch_size * world,
+                         "metrics": result.val_metrics}
+                periodic = out_dir / f"step_{done:06d}.pt"
+                save_checkpoint(periodic, module, optimizer, scheduler, cfg, done, extra)
+                save_checkpoint(out_dir / LAST_CHECKPOINT, module, optimizer, scheduler, cfg,
+                                done, extra)
+                result.last_checkpoint = out_dir / LAST_CHECKPOINT
+                for old in sorted(out_dir.glob("step_*.pt"))[:-KEEP_CHECKPOINTS]:
+                    old.unlink()
+            if world > 1:
+                dist.barrier()
+    bar.close()
+    if step_times:
+        result.mean_step_time_s = float(np.mean(step_times))
+    if is_main:
+        plot_loss_curves(log_path, out_dir / "loss.png")
+    if created_group:
+        dist.destroy_process_group()
+    return result

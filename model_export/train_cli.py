@@ -1,0 +1,78 @@
+"""``suction-grasp train --config FILE``: train the thesis's networks.
+
+Also ``python -m model_export.train_cli --config FILE``; under ``torchrun`` every
+process runs it and they train together (DDP, gloo):
+
+    torchrun --standalone --nproc_per_node 2 -m model_export.train_cli --config FILE
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from typing import Any
+
+import yaml
+
+from model_export.config import load_config
+
+logger = logging.getLogger(__name__)
+
+
+def _override(text: str) -> tuple[str, Any]:
+    key, sep, value = text.partition("=")
+    if not sep:
+        raise argparse.ArgumentTypeError(f"expected KEY=VALUE, got {text!r}")
+    return key, yaml.safe_load(value)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--config", required=True, help="training config (YAML or JSON)")
+    parser.add_argument("--resume", default=None,
+                        help="checkpoint to resume from, or 'auto' for OUTPUT_DIR/last.pt")
+    parser.add_argument("--output-dir", default=None, help="override the config's output_dir")
+    parser.add_argument("--data", default=None, help="override the config's data.root")
+    parser.add_argument("--set", dest="overrides", action="append", type=_override, default=[],
+                        metavar="KEY=VALUE", help="override a config value (dotted key)")
+
+
+def run(args: argparse.Namespace) -> int:
+    from model_export.train import train
+
+    overrides = dict(args.overrides)
+    if args.output_dir:
+        overrides["output_dir"] = args.output_dir
+    if args.data:
+        overrides["data.root"] = args.data
+    cfg = load_config(args.config, overrides)
+    result = train(cfg, resume=args.resume)
+    print(f"trained to step {result.step}; mean step {result.mean_step_time_s:.3f} s; "
+          f"last checkpoint {result.last_checkpoint}; best {result.best_checkpoint}")
+    if result.val_metrics:
+        keys = ("classifier_f1", "classifier_top1_distance_m", "sampler_coverage",
+                "sampler_unique", "classifier_pick_success_top1")
+        print("validation: " + ", ".join(f"{k}={result.val_metrics[k]:.4f}" for k in keys
+                                         if k in result.val_metrics))
+    return 0
+
+
+def register(subparsers: Any) -> None:
+    """Add the ``train`` subcommand (entry point of the ``suction_grasp.commands`` group)."""
+    parser = subparsers.add_parser("train", help="train the grasp networks",
+                                   description=__doc__,
+                                   formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_arguments(parser)
+    parser.set_defaults(func=run)
+
+
+def main(argv: list[str] | None = None) -> int:
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    parser = argparse.ArgumentParser(prog="suction-grasp train", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_arguments(parser)
+    return run(parser.parse_args(argv))
+
+
+if __name__ == "__main__":
+    sys.exit(main())
