@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import socket
+import threading
 from collections.abc import Iterator
 
 import anyio.from_thread
@@ -20,7 +22,16 @@ from PIL import Image
 
 pytest.importorskip("fastapi")
 
-from clients import AsyncGraspClient, GraspClient, ValidationError, cli, pick_with_fallback
+from clients import (
+    NO_RETRIES,
+    APIConnectionError,
+    AsyncGraspClient,
+    GraspClient,
+    RetryPolicy,
+    ValidationError,
+    cli,
+    pick_with_fallback,
+)
 from clients.intrinsics import from_matrix
 from service.api.app import create_app
 from service.settings import Settings
@@ -33,6 +44,8 @@ BOX_HALF_SIDE_M = 0.08
 #: Tolerance of a grasp's height over the table or the box top (noise-free depth).
 SURFACE_TOL_M = 0.01
 TOP_K = 5
+LOOPBACK = "127.0.0.1"
+SERVER_START_TIMEOUT_S = 20.0
 
 
 def _scene() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -209,3 +222,51 @@ def test_async_client_through_asgi_transport(app):
     ready, result = asyncio.run(run())
     assert ready is True
     _assert_on_scene_surfaces(result)
+
+
+# --------------------------------------------------------------------------- real sockets
+
+
+def _free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+        sock.bind((LOOPBACK, 0))
+        return sock.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def live_url() -> Iterator[str]:
+    """A fresh app served by uvicorn on a loopback port, for the length of the module."""
+    uvicorn = pytest.importorskip("uvicorn")
+    port = _free_port()
+    config = uvicorn.Config(create_app(Settings()), host=LOOPBACK, port=port,
+                            log_level="warning", lifespan="on")
+    server = uvicorn.Server(config)
+    thread = threading.Thread(target=server.run, daemon=True)
+    thread.start()
+    url = f"http://{LOOPBACK}:{port}"
+    with GraspClient(url, retry=NO_RETRIES) as probe:
+        if not probe.wait_until_ready(SERVER_START_TIMEOUT_S, poll_interval_s=0.05):
+            pytest.fail(f"uvicorn did not become ready on {url}")
+    yield url
+    server.should_exit = True
+    thread.join(SERVER_START_TIMEOUT_S)
+
+
+def test_client_over_real_http_on_loopback(live_url):
+    with GraspClient(live_url, timeout=30.0) as client:
+        result = client.predict(DEPTH_MM, INTRINSICS, T_BASE_CAM, top_k=3, policy="analytic",
+                                request_id="loopback-1")
+        with pytest.raises(ValidationError, match="camera_to_base"):
+            client.predict(DEPTH_MM, INTRINSICS, np.diag([1.0, 1.0, -1.0, 1.0]))
+    _assert_on_scene_surfaces(result)
+    assert result.request_id == "loopback-1"
+
+
+def test_closed_port_raises_connection_error_after_retries():
+    url = f"http://{LOOPBACK}:{_free_port()}"  # nothing listens there any more
+    sleeps: list[float] = []
+    retry = RetryPolicy(max_attempts=3, initial_backoff_s=0.01)
+    client = GraspClient(url, retry=retry, sleep=sleeps.append)
+    with client, pytest.raises(APIConnectionError, match="cannot reach"):
+        client.health()
+    assert len(sleeps) == 2
