@@ -123,7 +123,7 @@ class SceneGenerator:
             depth_m, scene.intrinsics, scene.T_base_cam, cfg.preprocess,
             workspace=scene.workspace_base_m,
         )
-        if len(cloud) < MIN_CLOUD_POINTS:
+        if len(cloud) < min(MIN_CLOUD_POINTS, cfg.num_points):
             return None, f"{len(cloud)} points after preprocessing"
         idx = sample_network_input(cloud, cfg.num_points, rng)
         labels = label_points(

@@ -78,6 +78,46 @@ def true_surface_points(
     return points, normals, geometry
 
 
+def score_contacts(
+    scene: Scene,
+    contacts_m: np.ndarray,
+    normals: np.ndarray,
+    instance_ids: np.ndarray,
+    cup_radius_m: float = DEFAULT_CUP_RADIUS_M,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Score suction at true contacts (M, 3) approached along -``normals`` (M, 3, unit,
+    outward), lifting instance ``instance_ids`` (M,) (-1 = support: not scored, 0).
+
+    Returns (quality, seal, wrench) float32 (M,) and collision bool (M,).
+    """
+    num = len(contacts_m)
+    quality = np.zeros(num, np.float32)
+    seal = np.zeros(num, np.float32)
+    wrench = np.zeros(num, np.float32)
+    collision = np.zeros(num, bool)
+    on_object = np.flatnonzero(np.asarray(instance_ids) >= 0)
+    if len(on_object) == 0:
+        return quality, seal, wrench, collision
+    contacts = np.asarray(contacts_m, np.float64)[on_object]
+    n = np.asarray(normals, np.float64)[on_object]
+    samples, obstacles = local_surface_samples(scene.raycaster(), contacts, n, cup_radius_m)
+    coms = np.array([o.com_base_m for o in scene.objects])[np.asarray(instance_ids)[on_object]]
+    scores = score_suction(
+        SurfaceIndex(samples),
+        contacts,
+        -n,
+        coms,
+        GRAVITY_BASE,
+        cup_radius_m,
+        obstacles=SurfaceIndex(obstacles),
+    )
+    quality[on_object] = scores.quality
+    seal[on_object] = scores.seal
+    wrench[on_object] = scores.wrench
+    collision[on_object] = scores.collision > 0
+    return quality, seal, wrench, collision
+
+
 def label_points(
     scene: Scene,
     view: RenderedView,
@@ -88,32 +128,9 @@ def label_points(
     """Suction labels of observed points (N, 3) with pixels (N, 2); see module doc."""
     true_pts, true_n, geometry = true_surface_points(scene, view, points_base_m, pixels_uv)
     instance = scene.instance_of_geometry(geometry)
-    num = len(true_pts)
-    quality = np.zeros(num, np.float32)
-    seal = np.zeros(num, np.float32)
-    wrench = np.zeros(num, np.float32)
-    collision = np.zeros(num, bool)
-    on_object = np.flatnonzero(instance >= 0)
-    if len(on_object):
-        contacts = true_pts[on_object]
-        normals = true_n[on_object]
-        samples, obstacles = local_surface_samples(
-            scene.raycaster(), contacts, normals, cup_radius_m
-        )
-        coms = np.array([o.com_base_m for o in scene.objects])[instance[on_object]]
-        scores = score_suction(
-            SurfaceIndex(samples),
-            contacts,
-            -normals,
-            coms,
-            GRAVITY_BASE,
-            cup_radius_m,
-            obstacles=SurfaceIndex(obstacles),
-        )
-        quality[on_object] = scores.quality
-        seal[on_object] = scores.seal
-        wrench[on_object] = scores.wrench
-        collision[on_object] = scores.collision > 0
+    quality, seal, wrench, collision = score_contacts(
+        scene, true_pts, true_n, instance, cup_radius_m
+    )
     return PointLabels(
         quality=quality,
         seal=seal,

@@ -143,6 +143,36 @@ class Scene:
         return np.where((g >= 0) & (g < len(self.objects)), g, -1).astype(np.int16)
 
 
+def compose_scene(
+    objects: list[tuple[ObjectAsset, np.ndarray]],
+    intrinsics: CameraIntrinsics,
+    T_base_cam: np.ndarray,
+    table_top_z_m: float = 0.0,
+    table_centre_xy: np.ndarray | None = None,
+    preset: SensorPreset = SENSOR_PRESETS[0],
+    scene_id: str = "composed",
+) -> Scene:
+    """A scene of given objects at given poses ``T_base_obj`` (4, 4) on a table, seen by
+    a given camera (for tests and hand-made scenes; no settling is done)."""
+    placed = [PlacedObject(a, np.asarray(T, np.float64)) for a, T in objects]
+    centre = (
+        np.mean([p.T_base_obj[:2, 3] for p in placed], axis=0)
+        if table_centre_xy is None else np.asarray(table_centre_xy, np.float64)
+    )
+    verts = np.vstack([p.vertices_base_m for p in placed])
+    margin = WORKSPACE_MARGIN_RANGE_M[1]
+    workspace = (
+        np.array([*(verts[:, :2].min(axis=0) - margin), table_top_z_m - WORKSPACE_BELOW_M]),
+        np.array([*(verts[:, :2].max(axis=0) + margin), verts[:, 2].max() + WORKSPACE_ABOVE_M]),
+    )
+    return Scene(
+        scene_id=scene_id, kind="single" if len(placed) == 1 else "clutter", support="table",
+        objects=placed, supports=[table_mesh(centre, table_top_z_m)],
+        support_top_z_m=float(table_top_z_m), preset=preset, intrinsics=intrinsics,
+        T_base_cam=np.asarray(T_base_cam, np.float64), workspace_base_m=workspace,
+    )
+
+
 def table_mesh(centre_xy: np.ndarray, top_z: float) -> tuple[np.ndarray, np.ndarray]:
     """A box slab with its top face at ``top_z`` (base frame), centred at ``centre_xy``."""
     hx, hy = TABLE_SIZE_M[0] / 2, TABLE_SIZE_M[1] / 2
