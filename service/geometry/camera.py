@@ -194,10 +194,12 @@ def backproject(
     if mask is not None:
         check_image_shape(np.asarray(mask), intrinsics, what="mask")
         valid &= np.asarray(mask, dtype=bool)
-    rows, cols = np.nonzero(valid)
-    z = depth_m[rows, cols].astype(np.float32)
-    points_cam_m = pixel_rays(intrinsics)[rows, cols] * z[:, None]
-    pixels_uv = np.stack([cols, rows], axis=1).astype(np.float32)
+    flat = np.flatnonzero(valid)
+    z = depth_m.reshape(-1)[flat].astype(np.float32)
+    points_cam_m = pixel_rays(intrinsics).reshape(-1, 3)[flat] * z[:, None]
+    pixels_uv = np.empty((len(flat), 2), dtype=np.float32)
+    pixels_uv[:, 0] = flat % intrinsics.width
+    pixels_uv[:, 1] = flat // intrinsics.width
     return points_cam_m, pixels_uv
 
 

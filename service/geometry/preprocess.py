@@ -34,6 +34,10 @@ from service.geometry.transform import (
 )
 
 OUTLIER_METHODS = ("statistical", "radius", "none")
+#: "open3d": PCA normals of every point (Open3D hybrid search); "view": unit vectors
+#: toward the camera, for consumers that estimate normals themselves where needed
+#: (the analytic policy fits the cup footprint at its candidates only).
+NORMAL_METHODS = ("open3d", "view")
 
 
 @dataclass(frozen=True)
@@ -42,6 +46,9 @@ class PreprocessParams:
 
     #: [near, far] along the optical axis; readings outside are dropped.
     depth_range_m: tuple[float, float] = (0.1, 3.0)
+    #: Back-project every k-th pixel in each direction before voxelising (1: all);
+    #: worth it when the voxel spans several pixels.
+    pixel_stride: int = 1
     #: Voxel edge of the downsampling grid (camera frame); 0 disables it.
     voxel_size_m: float = 0.005
     #: "statistical", "radius" or "none".
@@ -53,6 +60,7 @@ class PreprocessParams:
     #: Normal estimation: hybrid search radius and neighbour cap.
     normal_radius_m: float = 0.015
     normal_max_nn: int = 30
+    normal_method: str = "open3d"
     #: Points given to the learned network (FPS order).
     num_points: int = 2048
 
@@ -63,6 +71,10 @@ class PreprocessParams:
             raise ValueError(f"depth_range_m must be 0 <= near < far, got {self.depth_range_m}")
         if self.outlier_method not in OUTLIER_METHODS:
             raise ValueError(f"outlier_method must be one of {OUTLIER_METHODS}")
+        if self.normal_method not in NORMAL_METHODS:
+            raise ValueError(f"normal_method must be one of {NORMAL_METHODS}")
+        if self.pixel_stride < 1:
+            raise ValueError("pixel_stride must be >= 1")
         if self.voxel_size_m < 0 or self.normal_radius_m <= 0 or self.num_points <= 0:
             raise ValueError("voxel_size_m >= 0, normal_radius_m > 0 and num_points > 0 needed")
 
@@ -175,6 +187,11 @@ def preprocess(
         mask = np.asarray(mask)
         check_image_shape(mask, intrinsics, what="mask")
         pick = valid & mask.astype(bool)
+    if params.pixel_stride > 1:
+        strided = np.zeros_like(pick)
+        k = params.pixel_stride
+        strided[::k, ::k] = pick[::k, ::k]
+        pick = strided
     points_cam, pixels_uv = backproject(depth_m, intrinsics, mask=pick)
     timings["backproject"] = _elapsed_ms(start)
 
@@ -203,7 +220,11 @@ def preprocess(
     timings["preprocess"] = _elapsed_ms(start)
 
     start = time.perf_counter()
-    normals_cam = estimate_normals(points_cam, params.normal_radius_m, params.normal_max_nn)
+    if params.normal_method == "open3d":
+        normals_cam = estimate_normals(points_cam, params.normal_radius_m, params.normal_max_nn)
+    else:
+        norm = np.maximum(np.linalg.norm(points_cam, axis=1, keepdims=True), 1e-12)
+        normals_cam = (-points_cam / norm).astype(np.float32)
     normals_base = transform_directions(T, normals_cam)
     timings["normals"] = _elapsed_ms(start)
 

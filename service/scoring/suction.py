@@ -94,19 +94,26 @@ class SurfaceIndex:
     def __len__(self) -> int:
         return int(self.points_m.shape[0])
 
-    def neighbourhoods(
+    def neighbour_rows(
         self, centres_m: np.ndarray, radius_m: float
     ) -> tuple[np.ndarray, np.ndarray]:
+        """Flat pairs (owner (K,) index of the centre, row (K,) index of the point)."""
         centres = np.asarray(centres_m, dtype=np.float64).reshape(-1, 3)
         if len(self) == 0 or len(centres) == 0:
-            return np.zeros(0, np.int64), np.zeros((0, 3))
+            return np.zeros(0, np.int64), np.zeros(0, np.int64)
         lists = self.tree.query_ball_point(centres, r=radius_m, workers=-1, return_sorted=False)
         counts = np.fromiter((len(x) for x in lists), dtype=np.int64, count=len(lists))
         if counts.sum() == 0:
-            return np.zeros(0, np.int64), np.zeros((0, 3))
-        flat = np.concatenate([np.asarray(x, dtype=np.int64) for x in lists if len(x)])
+            return np.zeros(0, np.int64), np.zeros(0, np.int64)
+        rows = np.concatenate([np.asarray(x, dtype=np.int64) for x in lists if len(x)])
         owner = np.repeat(np.arange(len(centres), dtype=np.int64), counts)
-        return owner, self.points_m[flat]
+        return owner, rows
+
+    def neighbourhoods(
+        self, centres_m: np.ndarray, radius_m: float
+    ) -> tuple[np.ndarray, np.ndarray]:
+        owner, rows = self.neighbour_rows(centres_m, radius_m)
+        return owner, self.points_m[rows]
 
     def sample_spacing_m(self, centres_m: np.ndarray, radius_m: float) -> np.ndarray | None:
         if self._spacing_m is None:
@@ -145,10 +152,15 @@ class DepthSurface:
         dv, du = np.mgrid[-n : n + 1, -n : n + 1]
         disc = du * du + dv * dv <= (n + 1) ** 2
         self._offsets = np.stack([du[disc], dv[disc]], axis=1)  # (P, 2)
+        self._depth_flat = self.depth_m.reshape(-1)
+        self._rays_flat = self.rays.reshape(-1, 3)
+
+    def _half_windows(self, centres: np.ndarray, radius_m: float) -> np.ndarray:
+        z = np.maximum(centres[:, 2] - radius_m, 1e-3)
+        return np.ceil(radius_m * self._focal / z)
 
     def _strides(self, centres: np.ndarray, radius_m: float) -> np.ndarray:
-        z = np.maximum(centres[:, 2] - radius_m, 1e-3)
-        half = np.ceil(radius_m * self._focal / z)
+        half = self._half_windows(centres, radius_m)
         return np.maximum(1, np.ceil(half / DEPTH_WINDOW_SAMPLES)).astype(np.int64)
 
     def neighbourhoods(
@@ -160,20 +172,27 @@ class DepthSurface:
         uv = np.rint(project(centres, self.intrinsics))
         ok = np.all(np.isfinite(uv), axis=1)
         # A centre behind the camera gets a window far off the image: no neighbours.
-        uv = np.where(ok[:, None], uv, -(10**9)).astype(np.int64)
+        uv = np.where(ok[:, None], uv, -(10**6)).astype(np.int32)
         stride = self._strides(centres, radius_m)
-        cols = uv[:, None, 0] + self._offsets[None, :, 0] * stride[:, None]
-        rows = uv[:, None, 1] + self._offsets[None, :, 1] * stride[:, None]
+        # Only the offsets some centre needs: the window shrinks with the query radius.
+        half = int(min(DEPTH_WINDOW_SAMPLES, np.max(np.ceil(
+            self._half_windows(centres, radius_m) / stride))))
+        offsets = self._offsets[np.max(np.abs(self._offsets), axis=1) <= half]
+        offsets = offsets[np.sum(offsets.astype(np.int64) ** 2, axis=1) <= (half + 1) ** 2]
+        step = stride.astype(np.int32)[:, None]
+        cols = uv[:, 0:1] + offsets[None, :, 0].astype(np.int32) * step
+        rows = uv[:, 1:2] + offsets[None, :, 1].astype(np.int32) * step
         height, width = self.depth_m.shape
         inside = (cols >= 0) & (cols < width) & (rows >= 0) & (rows < height)
-        owner, slot = np.nonzero(inside)
-        r, c = rows[owner, slot], cols[owner, slot]
-        z = self.depth_m[r, c]
-        points = self.rays[r, c] * z[:, None]
+        flat = (rows * width + cols)[inside]
+        owner = np.broadcast_to(np.arange(len(centres))[:, None], cols.shape)[inside]
+        z = self._depth_flat[flat]
         keep = np.isfinite(z)
-        d = points[keep] - centres[owner[keep]].astype(np.float32)
+        flat, owner, z = flat[keep], owner[keep], z[keep]
+        points = self._rays_flat[flat] * z[:, None]
+        d = points - centres.astype(np.float32)[owner]
         near = np.einsum("ij,ij->i", d, d) <= radius_m * radius_m
-        return owner[keep][near], points[keep][near]
+        return owner[near].astype(np.int64), points[near]
 
     def sample_spacing_m(self, centres_m: np.ndarray, radius_m: float) -> np.ndarray | None:
         # One pixel at depth z spans z / f; strided windows sample every stride-th pixel.

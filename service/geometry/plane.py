@@ -1,0 +1,70 @@
+"""Dominant plane (table, bin floor) by RANSAC, vectorised over hypotheses."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+#: Points drawn per RANSAC round at most (the inlier count of every hypothesis is taken
+#: over this subsample; the final plane is refitted on all inliers).
+RANSAC_SUBSAMPLE = 4000
+
+
+@dataclass(frozen=True)
+class Plane:
+    """n . p + d = 0 with ``normal`` (3,) unit; ``inliers`` (N,) bool over the input."""
+
+    normal: np.ndarray
+    offset: float
+    inliers: np.ndarray
+
+    def signed_distance(self, points_m: np.ndarray) -> np.ndarray:
+        """(N,) signed distance of points (N, 3), metres, positive on the normal's side."""
+        return np.asarray(points_m, dtype=np.float64) @ self.normal + self.offset
+
+
+def fit_plane_lstsq(points_m: np.ndarray) -> tuple[np.ndarray, float]:
+    """Least-squares plane through points (N >= 3, 3): (unit normal, offset)."""
+    p = np.asarray(points_m, dtype=np.float64)
+    centroid = p.mean(axis=0)
+    _, _, vt = np.linalg.svd(p - centroid, full_matrices=False)
+    normal = vt[2]
+    return normal, float(-normal @ centroid)
+
+
+def dominant_plane(
+    points_m: np.ndarray,
+    distance_m: float,
+    rng: np.random.Generator,
+    *,
+    iterations: int = 200,
+    min_inlier_fraction: float = 0.1,
+) -> Plane | None:
+    """The plane with the most points within ``distance_m``, or None when the best one
+    holds fewer than ``min_inlier_fraction`` of the points (or N < 3).
+
+    Hypotheses from ``iterations`` random point triples (drawn with ``rng``) are scored
+    together on a subsample; the winner is refitted by least squares on its inliers.
+    """
+    p = np.asarray(points_m, dtype=np.float64).reshape(-1, 3)
+    num = len(p)
+    if num < 3:
+        return None
+    sub = p if num <= RANSAC_SUBSAMPLE else p[rng.choice(num, RANSAC_SUBSAMPLE, replace=False)]
+    triples = sub[rng.integers(0, len(sub), size=(iterations, 3))]
+    normals = np.cross(triples[:, 1] - triples[:, 0], triples[:, 2] - triples[:, 0])
+    norm = np.linalg.norm(normals, axis=1)
+    ok = norm > 1e-12
+    if not np.any(ok):
+        return None
+    normals = normals[ok] / norm[ok, None]
+    offsets = -np.einsum("ij,ij->i", normals, triples[ok, 0])
+    counts = (np.abs(sub @ normals.T + offsets) <= distance_m).sum(axis=0)
+    best = int(np.argmax(counts))
+    inliers = np.abs(p @ normals[best] + offsets[best]) <= distance_m
+    if inliers.sum() < max(3, min_inlier_fraction * num):
+        return None
+    normal, offset = fit_plane_lstsq(p[inliers])
+    inliers = np.abs(p @ normal + offset) <= distance_m
+    return Plane(normal=normal, offset=offset, inliers=inliers)

@@ -1,0 +1,327 @@
+"""The analytic policy: farthest-point candidates scored by the suction model on the
+observed surface (METHOD.md §7, ``service.scoring.suction``).
+
+For one cloud:
+
+1. "Up". With ``camera_to_base`` known, up is the base +z. Without it (identity: the
+   answer is in the camera frame) up is the normal of the dominant plane (RANSAC,
+   oriented toward the camera), else the camera's -y; both say so in a warning.
+2. Support. The dominant plane, when roughly horizontal (within
+   ``support_max_tilt_deg`` of up), is the table or bin floor the objects stand on:
+   its points, and anything below it, are not candidates (a suction cup seals a table
+   perfectly, which is not a pick).
+3. Candidates: ``num_candidates`` points of the rest by farthest point sampling, so
+   they spread over every object.
+4. Approach = -normal, the normal being a plane fit to the full-resolution readings
+   within the cup radius of the contact: the surface the cup lip actually meets.
+5. Centre of mass (for the wrench): with the support removed, the cloud falls apart
+   into connected segments (points closer than ``segment_link_voxels`` voxels are
+   linked), roughly one per object or pile of touching objects. The centre of mass of
+   a contact is taken over its own segment's points within ``com_radius_m``: across
+   gravity, the middle of their extent (a box seen obliquely shows a side face, and a
+   plain centroid would lean toward it); along gravity, their mean height. Cheap (one
+   KD-tree pair query and one ball query per candidate), robust to holes, and it puts
+   the lever arm where the wrench term should punish it: at contacts far from an
+   object's middle. The radius cap keeps a large pile of touching objects from having
+   one far-away centre that would fail every contact on it.
+6. Scores: seal on the full-resolution depth (``DepthSurface``), wrench with gravity
+   = -up, collision of the cup body with the (voxelised) cloud; quality = seal *
+   wrench * (1 - collision). Candidates with zero quality are dropped.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import math
+import time
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
+
+from service.geometry.camera import backproject
+from service.geometry.plane import Plane, dominant_plane
+from service.geometry.preprocess import Cloud, PreprocessParams
+from service.geometry.sampling import farthest_point_sampling
+from service.scoring.suction import (
+    DepthSurface,
+    SuctionModelParams,
+    SurfaceIndex,
+    score_suction,
+)
+from service.types import DEFAULT_CUP_RADIUS_M, ModelIdentity, PredictParams
+
+from . import PolicyCandidates
+
+logger = logging.getLogger(__name__)
+
+POLICY_NAME = "analytic"
+POLICY_VERSION = "1.0.0"
+#: Fixed seed of the support-plane RANSAC: the same frame always gives the same answer.
+RANSAC_SEED = 0
+
+WARN_UP_FROM_PLANE = (
+    "camera_to_base not given: answering in the camera frame, with gravity taken "
+    "against the normal of the dominant support plane"
+)
+WARN_UP_FROM_CAMERA = (
+    "camera_to_base not given and no dominant support plane found: answering in the "
+    "camera frame, with gravity assumed along the camera's +y (image down)"
+)
+WARN_NO_CANDIDATES = "no surface off the support plane to grasp"
+
+
+#: The analytic policy's own preprocessing: coarser than a network's input (the seal is
+#: judged on the full-resolution depth, the cloud only places candidates and centres
+#: of mass and checks collisions), which keeps it within its latency budget.
+ANALYTIC_PREPROCESS = PreprocessParams(
+    pixel_stride=2,
+    voxel_size_m=0.008,
+    outlier_method="statistical",
+    outlier_num_neighbors=8,
+    outlier_std_ratio=3.0,
+    normal_method="view",
+)
+
+
+@dataclass(frozen=True)
+class AnalyticParams:
+    """Knobs of the analytic policy; metres and degrees."""
+
+    num_candidates: int = 256
+    cup_radius_m: float = DEFAULT_CUP_RADIUS_M
+    com_radius_m: float = 0.08
+    #: Cloud points closer than this many voxels belong to the same segment.
+    segment_link_voxels: float = 1.8
+    support_distance_m: float = 0.006
+    support_max_tilt_deg: float = 30.0
+    support_min_fraction: float = 0.1
+    ransac_iterations: int = 200
+    #: Every k-th pixel of the frame is used to find the support plane.
+    support_pixel_stride: int = 4
+    #: A plane with more than this fraction of the frame below it is not a support.
+    support_max_below_fraction: float = 0.05
+    #: Quality at or below this is not returned.
+    min_quality: float = 0.0
+    suction: SuctionModelParams = field(default_factory=SuctionModelParams)
+
+
+def _identity(params: AnalyticParams, preprocess: PreprocessParams) -> ModelIdentity:
+    """The analytic policy's identity: its version and a hash of every parameter, so an
+    answer names exactly the model that gave it."""
+    blob = json.dumps(
+        {"version": POLICY_VERSION, "policy": asdict(params), "preprocess": preprocess.to_dict()},
+        sort_keys=True,
+    ).encode()
+    return ModelIdentity(POLICY_NAME, POLICY_VERSION, hashlib.sha256(blob).hexdigest())
+
+
+def footprint_normals(
+    surface: DepthSurface, contacts_cam_m: np.ndarray, radius_m: float
+) -> np.ndarray:
+    """Unit normals (M, 3) of the plane fitted to the readings within ``radius_m`` of each
+    contact (camera frame), oriented toward the camera."""
+    contacts = np.asarray(contacts_cam_m, dtype=np.float64).reshape(-1, 3)
+    num = len(contacts)
+    owner, points = surface.neighbourhoods(contacts, radius_m)
+    d = np.asarray(points, dtype=np.float64) - contacts[owner]
+    counts = np.bincount(owner, minlength=num).astype(np.float64)
+    safe = np.maximum(counts, 1.0)
+    sums = np.stack([np.bincount(owner, d[:, i], minlength=num) for i in range(3)], 1)
+    mean = sums / safe[:, None]
+    cov = np.empty((num, 3, 3))
+    for i in range(3):
+        for j in range(i, 3):
+            second = np.bincount(owner, d[:, i] * d[:, j], minlength=num) / safe
+            cov[:, i, j] = cov[:, j, i] = second - mean[:, i] * mean[:, j]
+    _, vecs = np.linalg.eigh(cov)
+    normals = vecs[:, :, 0]
+    few = counts < 3
+    normals[few] = -contacts[few] / np.linalg.norm(contacts[few], axis=1, keepdims=True)
+    flip = np.einsum("ij,ij->i", normals, contacts) > 0  # must face the camera at the origin
+    normals[flip] *= -1
+    return normals
+
+
+def segment_labels(points_m: np.ndarray, eligible: np.ndarray, link_m: float) -> np.ndarray:
+    """(N,) int64 label of the connected surface segment of each eligible point (points
+    closer than ``link_m`` are connected); -1 for points that are not eligible."""
+    labels = np.full(len(points_m), -1, dtype=np.int64)
+    rows = np.flatnonzero(eligible)
+    if len(rows) == 0:
+        return labels
+    pairs = cKDTree(points_m[rows]).query_pairs(link_m, output_type="ndarray")
+    graph = coo_matrix(
+        (np.ones(len(pairs), dtype=np.int8), (pairs[:, 0], pairs[:, 1])),
+        shape=(len(rows), len(rows)),
+    )
+    _, labels[rows] = connected_components(graph, directed=False)
+    return labels
+
+
+def centres_of_mass(
+    index: SurfaceIndex,
+    labels: np.ndarray,
+    contact_rows: np.ndarray,
+    radius_m: float,
+    up: np.ndarray,
+) -> np.ndarray:
+    """(M, 3) centre of mass of the object under each contact (cloud rows
+    ``contact_rows``): the points of the contact's segment within ``radius_m``, taken
+    at the middle of their extent across gravity (so a box seen from one side is not
+    pulled toward its visible side face) and at their mean height along ``up``."""
+    contacts = index.points_m[contact_rows]
+    num = len(contacts)
+    owner, rows = index.neighbour_rows(contacts, radius_m)
+    same = labels[rows] == labels[contact_rows][owner]
+    owner, points = owner[same], index.points_m[rows[same]]
+    up = up / np.linalg.norm(up)
+    e1 = np.cross(up, [1.0, 0.0, 0.0])
+    if np.linalg.norm(e1) < 1e-6:
+        e1 = np.cross(up, [0.0, 1.0, 0.0])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(up, e1)
+    basis = np.stack([e1, e2, up])  # rows: two horizontal axes, then up
+    local = points @ basis.T
+    com_local = contacts @ basis.T
+    counts = np.bincount(owner, minlength=num)
+    has = counts > 0
+    starts = np.r_[0, np.cumsum(counts)[:-1]][has]
+    if len(starts):
+        lo = np.minimum.reduceat(local[:, :2], starts, axis=0)
+        hi = np.maximum.reduceat(local[:, :2], starts, axis=0)
+        com_local[has, :2] = (lo + hi) / 2
+        com_local[has, 2] = np.add.reduceat(local[:, 2], starts) / counts[has]
+    return com_local @ basis
+
+
+class AnalyticPolicy:
+    """Geometric suction policy (see the module docstring). Stateless, thread-safe."""
+
+    name = POLICY_NAME
+
+    def __init__(
+        self,
+        params: AnalyticParams | None = None,
+        preprocess_params: PreprocessParams = ANALYTIC_PREPROCESS,
+    ) -> None:
+        self.params = params or AnalyticParams()
+        self.preprocess_params = preprocess_params
+        self.identity = _identity(self.params, preprocess_params)
+
+    def candidates(
+        self, cloud: Cloud, timings: dict[str, float] | None = None
+    ) -> PolicyCandidates:
+        """Scored candidates with the policy's default cup radius."""
+        return self._candidates(cloud, self.params.cup_radius_m, timings)
+
+    def candidates_for_request(
+        self, cloud: Cloud, params: PredictParams, timings: dict[str, float] | None = None
+    ) -> PolicyCandidates:
+        """Scored candidates with the request's cup radius, when it gives one."""
+        radius = params.cup_radius_m
+        return self._candidates(
+            cloud, radius if radius is not None else self.params.cup_radius_m, timings
+        )
+
+    def _scene_points(self, cloud: Cloud) -> np.ndarray:
+        """A strided sample of every valid reading of the frame (camera frame): the
+        support plane is looked for in the whole view, not in the ROI / workspace."""
+        assert cloud.valid_mask is not None and cloud.intrinsics is not None
+        k = self.params.support_pixel_stride
+        sample = np.zeros_like(cloud.valid_mask)
+        sample[::k, ::k] = cloud.valid_mask[::k, ::k]
+        points, _ = backproject(cloud.depth_m, cloud.intrinsics, mask=sample)
+        return points
+
+    def _support(
+        self, cloud: Cloud, rng: np.random.Generator
+    ) -> tuple[np.ndarray, list[str], Plane | None]:
+        """(up (3,) camera frame, warnings, support plane or None)."""
+        p = self.params
+        scene = self._scene_points(cloud)
+        plane = dominant_plane(
+            scene, p.support_distance_m, rng,
+            iterations=p.ransac_iterations, min_inlier_fraction=p.support_min_fraction,
+        )
+        if plane is not None and plane.offset < 0:
+            # Orient the normal toward the camera at the origin: n . 0 + d > 0.
+            plane = Plane(normal=-plane.normal, offset=-plane.offset, inliers=plane.inliers)
+        warnings: list[str] = []
+        if cloud.frame == "base":
+            up = cloud.T_base_cam[:3, :3].T @ np.array([0.0, 0.0, 1.0])
+        elif plane is not None:
+            up = plane.normal.copy()
+            warnings.append(WARN_UP_FROM_PLANE)
+        else:
+            up = np.array([0.0, -1.0, 0.0])
+            warnings.append(WARN_UP_FROM_CAMERA)
+        if plane is None:
+            return up, warnings, None
+        tilt = math.degrees(math.acos(min(1.0, abs(float(plane.normal @ up)))))
+        # A support has (almost) nothing below it: a large object's top face seen with
+        # the table around it is not one.
+        below = np.mean(plane.signed_distance(scene) * np.sign(plane.normal @ up)
+                        < -2 * p.support_distance_m)
+        if tilt > p.support_max_tilt_deg or below > p.support_max_below_fraction:
+            return up, warnings, None
+        return up, warnings, plane
+
+    def _candidates(
+        self, cloud: Cloud, cup_radius_m: float, timings: dict[str, float] | None
+    ) -> PolicyCandidates:
+        timings = timings if timings is not None else {}
+        start = time.perf_counter()
+        p = self.params
+        empty = PolicyCandidates(np.zeros(0, np.int64), np.zeros(0, np.float32), len(cloud))
+        if len(cloud) == 0:
+            return empty
+        if cloud.depth_m is None or cloud.intrinsics is None:
+            raise ValueError("the analytic policy needs the cloud's depth image and intrinsics")
+        rng = np.random.default_rng(RANSAC_SEED)
+        up, warnings, plane = self._support(cloud, rng)
+
+        eligible = np.ones(len(cloud), dtype=bool)
+        if plane is not None:
+            height = plane.signed_distance(cloud.points_cam_m) * np.sign(plane.normal @ up)
+            eligible = height > p.support_distance_m
+            if not eligible.any():
+                # Everything in the ROI lies on the support: it is the object itself
+                # (a large flat box top filling the view, say).
+                eligible = np.ones(len(cloud), dtype=bool)
+        pool = np.flatnonzero(eligible)
+        if len(pool) == 0:
+            timings["inference"] = (time.perf_counter() - start) * 1e3
+            return PolicyCandidates(empty.indices, empty.scores, len(cloud),
+                                    warnings=(*warnings, WARN_NO_CANDIDATES))
+
+        n = min(p.num_candidates, len(pool))
+        picks = pool[farthest_point_sampling(cloud.points_cam_m[pool], n)]
+        contacts = cloud.points_cam_m[picks].astype(np.float64)
+
+        surface = DepthSurface(cloud.depth_m, cloud.intrinsics, cloud.valid_mask)
+        normals = footprint_normals(surface, contacts, cup_radius_m)
+        obstacles = SurfaceIndex(cloud.points_cam_m)
+        link = p.segment_link_voxels * max(self.preprocess_params.voxel_size_m, 1e-3)
+        labels = segment_labels(obstacles.points_m, eligible, link)
+        com = centres_of_mass(obstacles, labels, picks, p.com_radius_m, up)
+        scores = score_suction(
+            surface, contacts, -normals, com, -up, cup_radius_m,
+            obstacles=obstacles, params=p.suction, chunk=max(1, n),
+        )
+        good = scores.quality > p.min_quality
+        timings["inference"] = (time.perf_counter() - start) * 1e3
+        logger.debug(
+            "analytic: %d candidates, %d with quality > %g", n, int(good.sum()), p.min_quality
+        )
+        return PolicyCandidates(
+            indices=picks[good].astype(np.int64),
+            scores=np.clip(scores.quality[good], 0.0, 1.0).astype(np.float32),
+            num_points=len(cloud),
+            normals_cam=normals[good].astype(np.float32),
+            warnings=tuple(warnings),
+        )
