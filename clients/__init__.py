@@ -1,7 +1,7 @@
 """Python client SDK of the suction grasp service.
 
     >>> from clients import GraspClient, intrinsics
-    >>> K = intrinsics.from_realsense(profile.get_intrinsics())
+    >>> K = intrinsics.from_realsense(depth_profile.get_intrinsics())
     >>> with GraspClient("http://127.0.0.1:8000") as client:
     ...     result = client.predict(depth_u16, K, T_base_cam, top_k=5)
     >>> result.positions  # (N, 3) metres, robot base frame, best first

@@ -9,6 +9,8 @@ import httpx
 import numpy as np
 import pytest
 from _client_fakes import FakeGraspServer, error_json, grasp_json, predict_json
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from PIL import Image
 
 from clients import cli, overlay
@@ -85,14 +87,14 @@ def test_overlay_png_is_written_with_markers_at_the_grasp_pixels(scene, tmp_path
     depth_path, k_path, depth_mm = scene
     out_path = tmp_path / "overlay.png"
     server = FakeGraspServer()
-    code, _, err = _run(["predict", depth_path, "--intrinsics", k_path, "--top-k", "2",
-                         "--overlay", out_path], server, capsys)
+    code, out, err = _run(["predict", depth_path, "--intrinsics", k_path, "--top-k", "2",
+                           "--overlay", out_path, "--json"], server, capsys)
     assert code == 0 and "overlay written" in err
     drawn = np.asarray(Image.open(out_path).convert("RGB")).astype(int)
     plain = overlay.colorize_depth(overlay.depth_to_metres(depth_mm)).astype(int)
     assert drawn.shape == (HEIGHT, WIDTH, 3)
     # The best grasp's marker is at its pixel, in the score colour (green for ~1).
-    u, v = FakeGraspServer().predict(server.bodies[0], "x")["grasps"][0]["pixel"]
+    u, v = json.loads(out)["grasps"][0]["pixel"]
     assert np.abs(drawn[int(v), int(u)] - plain[int(v), int(u)]).sum() > 60
     assert drawn[int(v), int(u)][1] > drawn[int(v), int(u)][0]
     # Far from every marker the depth image is untouched.
@@ -243,3 +245,14 @@ def test_table_prints_tiny_negative_components_without_a_minus_sign():
                                                   (-0.0, 0.0, -1.0))]))
     row = text.splitlines()[2]
     assert "+0.000 +0.250 +1.000" in row and "+0.000 +0.000 -1.000" in row
+
+
+@settings(max_examples=50, deadline=None)
+@given(u=st.floats(0, 639), v=st.floats(0, 479), z=st.floats(0.1, 5.0),
+       skew=st.floats(-2.0, 2.0))
+def test_overlay_projection_inverts_the_api_back_projection(u, v, z, skew):
+    k = Intrinsics(fx=610.0, fy=605.0, cx=320.0, cy=240.0, skew=skew, width=640, height=480)
+    y = (v - k.cy) / k.fy * z
+    x = (u - k.cx - k.skew * (v - k.cy) / k.fy) / k.fx * z
+    np.testing.assert_allclose(overlay.project_points(np.array([[x, y, z]]), k)[0], [u, v],
+                               atol=1e-6)

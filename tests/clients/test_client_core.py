@@ -95,6 +95,22 @@ def test_every_encoding_round_trips_any_uint16_image(depth, encoding):
         _core.decode_depth(_core.encode_depth(depth, encoding=encoding)), depth)
 
 
+_FLOAT_DEPTH = np.linspace(0.2, 2.0, 24 * 32, dtype=np.float32).reshape(24, 32)
+
+
+@pytest.mark.parametrize("depth, encoding", [
+    (_depth_u16(), "png"), (_depth_u16(), "npy"), (_depth_u16(), "raw"),
+    (_FLOAT_DEPTH, "npy"), (_FLOAT_DEPTH, "raw"),
+], ids=["uint16-png", "uint16-npy", "uint16-raw", "float32-npy", "float32-raw"])
+def test_the_service_decoder_reads_what_the_client_encodes(depth, encoding):
+    from service.codecs.depth import decode_depth as service_decode
+
+    image = _core.encode_depth(depth, encoding=encoding)
+    decoded = service_decode(base64.b64decode(image.data), image.encoding, max_pixels=10_000,
+                             dtype=image.dtype, width=image.width, height=image.height)
+    np.testing.assert_array_equal(decoded, depth)
+
+
 def test_integer_depth_that_fits_16_bits_is_accepted_and_larger_is_refused():
     fits = np.full((3, 3), 1234, dtype=np.int32)
     np.testing.assert_array_equal(_core.decode_depth(_core.encode_depth(fits)), fits)
