@@ -8,6 +8,12 @@ the cloud had fewer points than the network takes, or when the sampler chose a p
 twice), are the candidates; each keeps the classifier's score. The approach of a
 candidate is its inverted surface normal, which the grasp-pose stage turns into a
 tool frame.
+
+The network was trained in a base frame whose +z points up. When a request gives no
+``camera_to_base`` the cloud is in the camera frame, so the policy finds "up" as the
+analytic policy does (the normal of the dominant support plane, oriented toward the
+camera; else the camera's -y), rotates the network input so that up is +z, and says so
+in a warning. The rotation changes what the network sees, not which points it returns.
 """
 
 from __future__ import annotations
@@ -16,14 +22,63 @@ import logging
 import time
 import numpy as np
 
+from service.geometry.plane import dominant_plane
 from service.geometry.preprocess import Cloud, PreprocessParams, sample_network_input
 from service.inference.manifest import ModelBundle
 from service.policies import PolicyCandidates
+from service.policies.analytic import WARN_UP_FROM_CAMERA, WARN_UP_FROM_PLANE
 from service.types import ModelIdentity
 
 logger = logging.getLogger(__name__)
 
 POLICY_NAME = "learned"
+
+#: Support-plane search of camera-frame requests (as the analytic policy's defaults).
+SUPPORT_DISTANCE_M = 0.006
+SUPPORT_MIN_FRACTION = 0.1
+SUPPORT_RANSAC_ITERATIONS = 200
+#: Fixed RANSAC seed: the same frame always gives the same answer.
+SUPPORT_RANSAC_SEED = 0
+#: The camera's "up" when no support plane is found: image up, -y of the optical frame.
+CAMERA_UP = np.array([0.0, -1.0, 0.0])
+_BASE_UP = np.array([0.0, 0.0, 1.0])
+
+
+def rotation_taking(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(3, 3) proper rotation R with R @ a = b for unit vectors a, b (Rodrigues)."""
+    a = np.asarray(a, dtype=np.float64) / np.linalg.norm(a)
+    b = np.asarray(b, dtype=np.float64) / np.linalg.norm(b)
+    axis = np.cross(a, b)
+    sin, cos = float(np.linalg.norm(axis)), float(a @ b)
+    if sin < 1e-9:
+        if cos > 0:
+            return np.eye(3)
+        # Opposite vectors: a half turn about any axis orthogonal to a.
+        helper = np.array([1.0, 0.0, 0.0]) if abs(a[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+        axis = np.cross(a, helper)
+        axis /= np.linalg.norm(axis)
+        return 2.0 * np.outer(axis, axis) - np.eye(3)
+    axis /= sin
+    cross = np.array([[0.0, -axis[2], axis[1]], [axis[2], 0.0, -axis[0]],
+                      [-axis[1], axis[0], 0.0]])
+    return np.eye(3) + sin * cross + (1.0 - cos) * (cross @ cross)
+
+
+def camera_up(points_cam_m: np.ndarray) -> tuple[np.ndarray, str]:
+    """Up (3,) in the camera frame for a cloud with no extrinsics, and the warning to give.
+
+    The dominant plane's normal oriented toward the camera (a table or bin floor seen
+    from above), else the camera's -y.
+    """
+    rng = np.random.default_rng(SUPPORT_RANSAC_SEED)
+    plane = dominant_plane(points_cam_m, SUPPORT_DISTANCE_M, rng,
+                           iterations=SUPPORT_RANSAC_ITERATIONS,
+                           min_inlier_fraction=SUPPORT_MIN_FRACTION)
+    if plane is None:
+        return CAMERA_UP.copy(), WARN_UP_FROM_CAMERA
+    # The camera sits at the origin: n . 0 + d > 0 puts it on the normal's side.
+    normal = plane.normal if plane.offset >= 0 else -plane.normal
+    return normal / np.linalg.norm(normal), WARN_UP_FROM_PLANE
 
 
 def unique_best(indices: np.ndarray, scores: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -86,6 +141,13 @@ class LearnedPolicy:
         input_rows = sample_network_input(cloud, self.num_points)
         points_m = cloud.points_base_m[input_rows]
         normals = cloud.normals_base[input_rows]
+        warnings: tuple[str, ...] = ()
+        if cloud.frame == "camera":
+            up, warning = camera_up(cloud.points_cam_m)
+            R_up_cam = rotation_taking(up, _BASE_UP).astype(np.float32)
+            points_m = cloud.points_cam_m[input_rows] @ R_up_cam.T
+            normals = cloud.normals_cam[input_rows] @ R_up_cam.T
+            warnings = (warning,)
         timings["sample"] = (time.perf_counter() - start) * 1e3
 
         start = time.perf_counter()
@@ -94,4 +156,5 @@ class LearnedPolicy:
 
         picked_rows = input_rows[output.sample_indices]
         rows, scores = unique_best(picked_rows, np.clip(output.sample_scores, 0.0, 1.0))
-        return PolicyCandidates(rows, scores, min(len(cloud), self.num_points))
+        return PolicyCandidates(rows, scores, min(len(cloud), self.num_points),
+                                warnings=warnings)

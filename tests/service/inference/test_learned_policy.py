@@ -9,7 +9,8 @@ from service.geometry.camera import CameraIntrinsics
 from service.geometry.preprocess import preprocess
 from service.geometry.synthetic import box_and_cylinder_scene, look_at, render_depth
 from service.inference.manifest import load_bundle
-from service.policies.learned import LearnedPolicy, unique_best
+from service.policies.analytic import WARN_UP_FROM_PLANE
+from service.policies.learned import LearnedPolicy, camera_up, rotation_taking, unique_best
 
 SMALL_POINTS = 256
 #: A VGA camera 60 cm above the table, looking down at the test scene.
@@ -80,3 +81,34 @@ def test_small_cloud_is_padded_and_picks_stay_unique(policy, scene_cloud):
 def test_empty_cloud_gives_no_candidates(policy, scene_cloud):
     result = policy.candidates(scene_cloud.select(np.zeros(len(scene_cloud), dtype=bool)))
     assert result.indices.size == 0 and result.num_points == 0
+
+
+def test_rotation_taking_maps_a_to_b():
+    rng = np.random.default_rng(1)
+    for _ in range(20):
+        a, b = rng.normal(size=3), rng.normal(size=3)
+        R = rotation_taking(a, b)
+        np.testing.assert_allclose(R @ (a / np.linalg.norm(a)), b / np.linalg.norm(b), atol=1e-9)
+        np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-9)
+        assert np.linalg.det(R) == pytest.approx(1.0)
+    np.testing.assert_allclose(rotation_taking(np.array([0, 0, 1.0]), np.array([0, 0, -1.0]))
+                               @ np.array([0, 0, 1.0]), [0, 0, -1.0], atol=1e-12)
+
+
+def test_camera_frame_cloud_is_turned_upright_before_the_network(policy, bundle_dir):
+    """Without extrinsics, the network sees the same upright cloud as with them."""
+    T_base_cam = look_at(np.array(EYE_M), np.zeros(3))
+    depth_m = render_depth(box_and_cylinder_scene(), INTRINSICS, T_base_cam)
+    in_camera = preprocess(depth_m, INTRINSICS, np.eye(4), policy.preprocess_params)
+    in_base = preprocess(depth_m, INTRINSICS, T_base_cam, policy.preprocess_params)
+    up, warning = camera_up(in_camera.points_cam_m)
+    true_up = T_base_cam[:3, :3].T @ np.array([0.0, 0.0, 1.0])
+    assert warning == WARN_UP_FROM_PLANE
+    assert np.degrees(np.arccos(np.clip(up @ true_up, -1, 1))) < 2.0
+    from_camera = policy.candidates(in_camera)
+    from_base = policy.candidates(in_base)
+    assert from_camera.warnings == (WARN_UP_FROM_PLANE,) and from_base.warnings == ()
+    # The same points, up to the heading about +z (which training augments away)
+    # and the plane fit's small tilt: most of the picks agree.
+    shared = np.intersect1d(from_camera.indices, from_base.indices).size
+    assert shared >= 0.5 * min(from_camera.indices.size, from_base.indices.size)
