@@ -149,6 +149,7 @@ def predict(
     request_id: str = state[STATE_REQUEST_ID]
     deadline = state.get(STATE_STARTED, time.monotonic()) + settings.request_timeout_s
     policy, predictor = registry.select(body.options.policy, body.options.model)
+    state[STATE_LOG_FIELDS]["policy"] = policy
 
     def job() -> tuple[Prediction, float, float]:
         started = time.perf_counter()

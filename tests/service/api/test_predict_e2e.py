@@ -56,7 +56,7 @@ def _check_top_face_grasps(body: dict) -> None:
     assert body["policy"] == "analytic" and body["model"]["name"] == "analytic"
     assert 1 <= len(body["grasps"]) <= TOP_K
     assert body["num_points"] > 0
-    assert STAGES <= set(body["timings_ms"])
+    assert set(body["timings_ms"]) >= STAGES
     for rank, grasp in enumerate(body["grasps"]):
         assert grasp["rank"] == rank
         assert 0.0 <= grasp["score"] <= 1.0
