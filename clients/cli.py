@@ -123,8 +123,9 @@ def _add_predict(subparsers: Any, parent: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--scale",
         type=_positive_float,
-        default=DEFAULT_DEPTH_SCALE,
-        help="metres per unit of 16-bit depth (default %(default)s)",
+        default=None,
+        help=f"metres per unit of integer depth (default {DEFAULT_DEPTH_SCALE}); "
+        "float depth is metres unless given",
     )
     p.add_argument("--top-k", type=_positive_int, default=DEFAULT_TOP_K)
     p.add_argument(
@@ -212,7 +213,12 @@ def _load_inputs(args: argparse.Namespace) -> tuple[np.ndarray, Any, np.ndarray 
 
 def _run_predict(args: argparse.Namespace) -> int:
     depth, intrinsics, camera_to_base, mask = _load_inputs(args)
-    options: dict[str, Any] = {"top_k": args.top_k, "scale": args.scale}
+    # Float files hold metres: only an explicit --scale rescales them.
+    if args.scale is not None:
+        scale = args.scale
+    else:
+        scale = DEFAULT_DEPTH_SCALE if depth.dtype.kind in "iu" else 1.0
+    options: dict[str, Any] = {"top_k": args.top_k, "scale": scale}
     for name in (
         "policy",
         "model",
@@ -242,7 +248,7 @@ def _run_predict(args: argparse.Namespace) -> int:
         from clients.overlay import save_overlay
 
         try:
-            save_overlay(args.overlay, depth, result, intrinsics, camera_to_base, scale=args.scale)
+            save_overlay(args.overlay, depth, result, intrinsics, camera_to_base, scale=scale)
         except (OSError, ValueError) as exc:
             raise CommandError(f"cannot write overlay {args.overlay}: {exc}") from exc
         print(f"overlay written to {args.overlay}", file=sys.stderr)

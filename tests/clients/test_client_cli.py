@@ -13,7 +13,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from PIL import Image
 
-from clients import cli, overlay
+from clients import _core, cli, overlay
 from clients.depth_io import read_depth
 from clients.table import format_grasp_table
 from clients.types import PredictResult
@@ -256,3 +256,16 @@ def test_overlay_projection_inverts_the_api_back_projection(u, v, z, skew):
     x = (u - k.cx - k.skew * (v - k.cy) / k.fy) / k.fx * z
     np.testing.assert_allclose(overlay.project_points(np.array([[x, y, z]]), k)[0], [u, v],
                                atol=1e-6)
+
+
+def test_float_depth_files_are_sent_as_metres_unless_scaled(scene, tmp_path, capsys):
+    _, k_path, depth_mm = scene
+    npy = tmp_path / "depth_m.npy"
+    np.save(npy, depth_mm.astype(np.float32) / 1000)
+    server = FakeGraspServer()
+    assert _run(["predict", npy, "--intrinsics", k_path], server, capsys)[0] == 0
+    assert _run(["predict", npy, "--intrinsics", k_path, "--scale", "10"], server, capsys)[0] == 0
+    sent = [_core.decode_depth(body.depth) for body in server.bodies]
+    assert server.bodies[0].depth.encoding == "npy" and sent[0].dtype == np.float32
+    np.testing.assert_allclose(sent[0], depth_mm / 1000, rtol=1e-6)
+    np.testing.assert_allclose(sent[1], depth_mm / 100, rtol=1e-6)
