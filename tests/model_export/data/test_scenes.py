@@ -1,0 +1,109 @@
+"""Scenes: objects rest on the support and on each other without interpenetrating."""
+
+from __future__ import annotations
+
+import numpy as np
+import open3d as o3d
+import pytest
+
+from model_export.dataset.splits import build_object_split
+from model_export.objects.catalog import ObjectCatalog
+from model_export.scenes.cameras import (
+    CAMERA_DISTANCE_RANGE_M,
+    CAMERA_ELEVATION_RANGE_DEG,
+    random_camera_pose,
+)
+from model_export.scenes.scene import DROP_SAMPLE_SPACING_M, make_scene, sample_surface
+
+#: Allowed penetration depth: the contact search works on samples this far apart.
+PENETRATION_TOL_M = DROP_SAMPLE_SPACING_M
+SCENES = 4
+#: A resting object is this close to what holds it (surface samples 2 mm apart).
+CONTACT_TOL_M = 0.002
+
+
+def _distance(vertices, faces, points) -> np.ndarray:
+    scene = o3d.t.geometry.RaycastingScene()
+    mesh = o3d.t.geometry.TriangleMesh()
+    mesh.vertex.positions = o3d.core.Tensor(vertices.astype(np.float32))
+    mesh.triangle.indices = o3d.core.Tensor(faces.astype(np.int32))
+    scene.add_triangles(mesh)
+    return scene.compute_distance(o3d.core.Tensor(points.astype(np.float32))).numpy()
+
+
+def _occupancy(vertices, faces, points) -> np.ndarray:
+    scene = o3d.t.geometry.RaycastingScene()
+    mesh = o3d.t.geometry.TriangleMesh()
+    mesh.vertex.positions = o3d.core.Tensor(vertices.astype(np.float32))
+    mesh.triangle.indices = o3d.core.Tensor(faces.astype(np.int32))
+    scene.add_triangles(mesh)
+    q = o3d.core.Tensor(points.astype(np.float32))
+    inside = scene.compute_occupancy(q).numpy() > 0.5
+    depth = scene.compute_distance(q).numpy()
+    return inside & (depth > PENETRATION_TOL_M)
+
+
+@pytest.fixture(scope="module")
+def catalog_and_pool():
+    catalog = ObjectCatalog()
+    split = build_object_split((), catalog_seed=catalog.catalog_seed)
+    # Watertight single-part families only: occupancy needs a closed mesh.
+    closed = {"box", "cylinder", "ellipsoid", "capsule", "bottle", "convex_hull",
+              "bevelled_box", "dented_box"}
+    pool = [o for o in split.pool("train") if split.families[o] in closed]
+    return catalog, pool
+
+
+@pytest.mark.slow
+def test_clutter_objects_do_not_interpenetrate(catalog_and_pool):
+    catalog, pool = catalog_and_pool
+    for k in range(SCENES):
+        rng = np.random.default_rng([5, k])
+        scene = make_scene(f"s{k}", "clutter", pool, catalog, rng)
+        assert 1 <= len(scene.objects) <= 8
+        for i, a in enumerate(scene.objects):
+            pts = sample_surface(a.vertices_base_m, a.asset.faces, 0.003, 4000, rng)
+            assert pts[:, 2].min() >= scene.support_top_z_m - PENETRATION_TOL_M
+            for j, b in enumerate(scene.objects):
+                if i != j:
+                    bad = _occupancy(b.vertices_base_m, b.asset.faces, pts)
+                    assert not bad.any(), (k, a.asset.object_id, b.asset.object_id)
+
+
+def test_every_dropped_object_touches_the_table_or_another_object(catalog_and_pool):
+    """Settling stops at the first contact: nothing floats."""
+    catalog, pool = catalog_and_pool
+    scene = make_scene("s", "clutter", pool, catalog, np.random.default_rng(3))
+    assert len(scene.objects) >= 2
+    rng = np.random.default_rng(0)
+    for obj in scene.objects:
+        pts = sample_surface(obj.vertices_base_m, obj.asset.faces, 0.002, 20000, rng)
+        gap = pts[:, 2].min() - scene.support_top_z_m
+        for other in scene.objects:
+            if other is not obj:
+                gap = min(gap, float(_distance(other.vertices_base_m, other.asset.faces, pts).min()))
+        assert gap < CONTACT_TOL_M, obj.asset.object_id
+
+
+def test_single_scene_rests_on_the_table_in_a_stable_pose(catalog_and_pool):
+    catalog, pool = catalog_and_pool
+    scene = make_scene("s", "single", pool, catalog, np.random.default_rng(1))
+    assert len(scene.objects) == 1
+    assert abs(scene.objects[0].vertices_base_m[:, 2].min() - scene.support_top_z_m) < 1e-6
+
+
+def test_camera_distance_and_elevation_within_range():
+    target = np.array([0.5, 0.0, 0.0])
+    for k in range(50):
+        T = random_camera_pose(target, np.random.default_rng(k))
+        R = T[:3, :3]
+        np.testing.assert_allclose(R.T @ R, np.eye(3), atol=1e-9)
+        assert np.isclose(np.linalg.det(R), 1.0)
+        offset = T[:3, 3] - target
+        # The look-at point is jittered by a few cm; allow that much.
+        dist = np.linalg.norm(offset)
+        assert CAMERA_DISTANCE_RANGE_M[0] - 0.15 < dist < CAMERA_DISTANCE_RANGE_M[1] + 0.15
+        # The optical axis points down at 40-90 deg elevation.
+        down = -R[:, 2][2]
+        elevation = np.rad2deg(np.arcsin(np.clip(down, -1, 1)))
+        assert CAMERA_ELEVATION_RANGE_DEG[0] - 1e-6 <= elevation <= 90.0
