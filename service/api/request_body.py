@@ -9,7 +9,7 @@ the route, inside an inference slot; this step only parses and validates the env
 - ``multipart/form-data``: a file part ``depth`` (PNG, NPY or TIFF, told apart by their
   magic bytes), a part ``request`` with the JSON of ``schemas.PredictOptions``, and
   optionally a part ``scale`` (metres per unit of uint16 depth, default 0.001) and a
-  file part ``mask`` (PNG or NPY) instead of the base64 ``mask`` field.
+  part ``mask`` (a PNG or NPY file, or base64 text) instead of the ``mask`` field.
 
 Validation failures raise FastAPI's ``RequestValidationError`` so that they get the
 same 422 message (``intrinsics.fx: Input should be greater than 0``) in both cases.
@@ -24,6 +24,7 @@ from typing import Any
 from fastapi import Request
 from fastapi.exceptions import RequestValidationError
 from pydantic import ValidationError
+from starlette.concurrency import run_in_threadpool
 from starlette.datastructures import UploadFile
 
 from service import schemas
@@ -37,9 +38,9 @@ PART_REQUEST = "request"
 PART_SCALE = "scale"
 PART_MASK = "mask"
 MULTIPART_PARTS = frozenset({PART_DEPTH, PART_REQUEST, PART_SCALE, PART_MASK})
-#: At most this many file parts (depth, mask) and form fields (request, scale).
+#: At most this many file parts (depth, mask) and form fields (request, scale, mask).
 MAX_FILE_PARTS = 2
-MAX_FIELD_PARTS = 2
+MAX_FIELD_PARTS = 3
 REJECT_REASON_MEDIA_TYPE = "unsupported_media_type"
 
 
@@ -47,19 +48,33 @@ REJECT_REASON_MEDIA_TYPE = "unsupported_media_type"
 class PredictInput:
     """A parsed request: options, and the depth/mask still encoded.
 
-    ``depth_field`` is how error messages name the depth (``depth.data`` in JSON,
-    ``depth`` in multipart); ``mask_bytes`` is ``None`` without a mask.
+    ``depth_data``/``mask_data`` are file bytes, or base64 text (JSON bodies) that
+    ``depth_bytes()``/``mask_bytes()`` decode, so that this CPU work happens in the
+    worker thread, not on the event loop. ``depth_field`` is how error messages name the
+    depth (``depth.data`` in JSON, ``depth`` in multipart).
     """
 
     options: schemas.PredictOptions
-    depth_bytes: bytes
+    depth_data: bytes | str
     depth_encoding: str
     depth_scale: float
     depth_dtype: str | None
     depth_width: int | None
     depth_height: int | None
     depth_field: str
-    mask_bytes: bytes | None
+    mask_data: bytes | str | None
+
+    def depth_bytes(self) -> bytes:
+        """The depth file's bytes (base64 decoded when it came in JSON)."""
+        if isinstance(self.depth_data, str):
+            return decode_base64(self.depth_data, field=self.depth_field)
+        return self.depth_data
+
+    def mask_bytes(self) -> bytes | None:
+        """The mask file's bytes, or ``None`` without a mask."""
+        if isinstance(self.mask_data, str):
+            return decode_base64(self.mask_data, field=PART_MASK)
+        return self.mask_data
 
 
 def media_type_of(request: Request) -> str:
@@ -94,22 +109,24 @@ async def read_predict_input(request: Request) -> PredictInput:
 async def _read_json(request: Request) -> PredictInput:
     body = await request.body()
     try:
-        parsed = schemas.PredictRequest.model_validate_json(body)
+        # Off the event loop: a body may be tens of megabytes of JSON.
+        parsed = await run_in_threadpool(schemas.PredictRequest.model_validate_json, body)
     except ValidationError as exc:
         raise _validation_error(exc, whole="body") from None
     depth = parsed.depth
-    options = schemas.PredictOptions.model_validate(parsed.model_dump(exclude={"depth"}))
-    mask = decode_base64(parsed.mask, field=PART_MASK) if parsed.mask is not None else None
+    options = schemas.PredictOptions.model_construct(
+        **{name: getattr(parsed, name) for name in schemas.PredictOptions.model_fields}
+    )
     return PredictInput(
         options=options,
-        depth_bytes=decode_base64(depth.data, field="depth.data"),
+        depth_data=depth.data,
         depth_encoding=depth.encoding,
         depth_scale=depth.scale,
         depth_dtype=depth.dtype,
         depth_width=depth.width,
         depth_height=depth.height,
         depth_field="depth.data",
-        mask_bytes=mask,
+        mask_data=parsed.mask,
     )
 
 
@@ -161,11 +178,11 @@ async def _read_multipart(request: Request) -> PredictInput:
         if mask_part is not None and options.mask is not None:
             raise InvalidFieldError("give the mask either as a file part or in the request "
                                     "JSON, not both", field=PART_MASK)
-        mask: bytes | None = None
+        mask: bytes | str | None = options.mask
         if isinstance(mask_part, UploadFile):
             mask = await mask_part.read()
-        elif options.mask is not None:
-            mask = decode_base64(options.mask, field=PART_MASK)
+        elif isinstance(mask_part, str):
+            mask = mask_part  # a plain form field: base64 text, as in the JSON body
         depth_bytes = await depth_part.read()
     finally:
         await form.close()
@@ -176,14 +193,14 @@ async def _read_multipart(request: Request) -> PredictInput:
         raise DecodeError("is not a PNG, NPY or TIFF file", field=PART_DEPTH)
     return PredictInput(
         options=options,
-        depth_bytes=depth_bytes,
+        depth_data=depth_bytes,
         depth_encoding=encoding,
         depth_scale=scale,
         depth_dtype=None,
         depth_width=None,
         depth_height=None,
         depth_field=PART_DEPTH,
-        mask_bytes=mask,
+        mask_data=mask,
     )
 
 

@@ -88,15 +88,16 @@ def build_params(options: schemas.PredictOptions, mask: np.ndarray | None) -> Pr
 def _decode(body: PredictInput, max_pixels: int) -> tuple[np.ndarray, np.ndarray | None]:
     """(H, W) float32 metres with NaN for no reading, and the (H, W) bool mask."""
     depth = decode_depth(
-        body.depth_bytes, body.depth_encoding,  # type: ignore[arg-type]
+        body.depth_bytes(), body.depth_encoding,  # type: ignore[arg-type]
         max_pixels=max_pixels, dtype=body.depth_dtype,  # type: ignore[arg-type]
         width=body.depth_width, height=body.depth_height, field=body.depth_field,
     )
     intrinsics = body.options.intrinsics
     check_matches_intrinsics(depth.shape, intrinsics.width, intrinsics.height)
     mask = None
-    if body.mask_bytes is not None:
-        mask = decode_mask(body.mask_bytes, depth.shape, max_pixels=max_pixels)
+    mask_bytes = body.mask_bytes()
+    if mask_bytes is not None:
+        mask = decode_mask(mask_bytes, depth.shape, max_pixels=max_pixels)
     return depth_to_metres(depth, body.depth_scale), mask
 
 
