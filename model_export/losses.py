@@ -1,8 +1,11 @@
 """Loss terms of the thesis's networks (METHOD.md §3-5, thesis eq. 4.2-4.6, 4.18, 6.4,
 6.7, 6.9), each a plain function of tensors, and ``total_loss`` that weighs them.
 
-Squared distances in the MSE and Chamfer terms are divided by ``distance_scale_m``^2,
-so those terms are O(1) next to the cross-entropies instead of O(1e-4 m^2).
+The distance terms (the thesis's MSEs and the Chamfer distance) go through
+``robust_sq``: rho(d) = sqrt(1 + (d / s)^2) - 1 with s = ``distance_scale_m``, which is
+(d / s)^2 / 2 - an MSE in units of s - within s of the target and grows linearly beyond,
+so the terms are O(1) next to the cross-entropies, a far-off point still gets a full
+gradient, and one scene whose points are 20 cm off cannot swamp the batch.
 """
 
 from __future__ import annotations
@@ -20,6 +23,11 @@ from model_export.nets.pointnet2 import square_distance
 FAR_M2 = 1e6
 #: Quality within this of a scene's best counts as "the best labelled point" (ties).
 BEST_QUALITY_TOLERANCE = 1e-6
+
+
+def robust_sq(sq_m2: Tensor, scale_m: float) -> Tensor:
+    """rho of squared distances (m^2): sqrt(1 + d^2 / s^2) - 1, see the module docstring."""
+    return torch.sqrt(1.0 + sq_m2 / (scale_m * scale_m)) - 1.0
 
 
 def best_point_mask(quality: Tensor) -> Tensor:
@@ -65,7 +73,7 @@ def top_m_loss(logits: Tensor, xyz: Tensor, best_mask: Tensor, m: int, scale_m: 
     probability = positive_probability(logits)
     top_p, top_idx = torch.topk(probability, min(m, probability.shape[1]), dim=1)
     top_xyz = torch.gather(xyz, 1, top_idx.unsqueeze(-1).expand(-1, -1, 3))
-    sq = masked_min_sq_distance(top_xyz, xyz, best_mask) / (scale_m * scale_m)
+    sq = robust_sq(masked_min_sq_distance(top_xyz, xyz, best_mask), scale_m)
     valid = best_mask.any(dim=1)
     if not bool(valid.any()):
         return logits.sum() * 0.0
@@ -97,7 +105,7 @@ def sample_to_label_mse(sample_xyz: Tensor, xyz: Tensor, positives: Tensor,
     valid = positives.any(dim=1)
     if not bool(valid.any()):
         return sample_xyz.sum() * 0.0
-    sq = masked_min_sq_distance(sample_xyz, xyz, positives) / (scale_m * scale_m)
+    sq = robust_sq(masked_min_sq_distance(sample_xyz, xyz, positives), scale_m)
     return sq[valid].mean()
 
 
@@ -112,10 +120,9 @@ def simplification_loss(generated: Tensor, reference: Tensor, mask: Tensor,
     valid = mask.any(dim=1)
     if not bool(valid.any()):
         return generated.sum() * 0.0
-    sq = square_distance(generated, reference) / (scale_m * scale_m)  # (B, M, N)
-    far = FAR_M2 / (scale_m * scale_m)
-    gen_to_ref = sq.masked_fill(~mask.unsqueeze(1), far).amin(dim=2)  # (B, M)
-    ref_to_gen = sq.amin(dim=1)  # (B, N)
+    sq = square_distance(generated, reference)  # (B, M, N)
+    gen_to_ref = robust_sq(sq.masked_fill(~mask.unsqueeze(1), FAR_M2).amin(dim=2), scale_m)
+    ref_to_gen = robust_sq(sq.amin(dim=1), scale_m)  # (B, N)
     count = mask.sum(dim=1).clamp_min(1).to(sq.dtype)
     ref_term = (ref_to_gen * mask).sum(dim=1) / count
     per_scene = ref_term + gen_to_ref.mean(dim=1) + gen_to_ref.amax(dim=1)

@@ -16,6 +16,11 @@ import numpy as np  # noqa: E402
 _NON_LOSS_KEYS = {"kind", "step", "lr", "step_time_s", "gamma", "wall_time_s", "scenes_seen"}
 
 
+def _legend(ax) -> None:
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(fontsize=7)
+
+
 def read_log(path: str | Path) -> list[dict]:
     path = Path(path)
     if not path.is_file():
@@ -38,7 +43,7 @@ def plot_loss_curves(log_path: str | Path, out_path: str | Path) -> None:
     axes[0].set_xlabel("step")
     axes[0].set_ylabel("loss")
     axes[0].set_yscale("symlog", linthresh=1e-2)
-    axes[0].legend(fontsize=7)
+    _legend(axes[0])
     axes[0].set_title("training losses")
     for key in ("classifier_f1", "sampler_coverage", "classifier_pick_success_top1"):
         pts = [(r["step"], r[key]) for r in val if r.get(key) is not None]
@@ -47,7 +52,7 @@ def plot_loss_curves(log_path: str | Path, out_path: str | Path) -> None:
             axes[1].plot(steps, values, marker="o", label=key)
     axes[1].set_xlabel("step")
     axes[1].set_ylim(0, 1)
-    axes[1].legend(fontsize=7)
+    _legend(axes[1])
     axes[1].set_title("validation")
     fig.tight_layout()
     fig.savefig(out_path, dpi=100)
@@ -65,8 +70,7 @@ def plot_precision_recall(curves: Mapping[str, tuple[np.ndarray, np.ndarray]],
     ax.set_xlim(0, 1)
     ax.set_ylim(0, 1)
     ax.set_title("per-point precision-recall")
-    if curves:
-        ax.legend(fontsize=7)
+    _legend(ax)
     fig.tight_layout()
     fig.savefig(out_path, dpi=100)
     plt.close(fig)
@@ -85,7 +89,7 @@ def plot_bars(rows: Mapping[str, Mapping[str, float]], keys: Sequence[str],
     ax.set_xticklabels(names, rotation=30, ha="right", fontsize=7)
     ax.set_ylim(0, 1)
     ax.set_title(title)
-    ax.legend(fontsize=7)
+    _legend(ax)
     fig.tight_layout()
     fig.savefig(out_path, dpi=100)
     plt.close(fig)

@@ -161,6 +161,36 @@ def validation_metrics(module: GraspTrainModule, cfg: TrainConfig, source: Scene
     return flat, (result.pr_scores, result.pr_labels)
 
 
+def _check_replicas_agree(module: torch.nn.Module) -> None:
+    """Raise if DDP replicas ended with different weights (they must stay identical)."""
+    flat = torch.cat([p.detach().reshape(-1) for p in module.parameters()]).double()
+    low, high = flat.clone(), flat.clone()
+    dist.all_reduce(low, op=dist.ReduceOp.MIN)
+    dist.all_reduce(high, op=dist.ReduceOp.MAX)
+    if not torch.equal(low, high):
+        raise RuntimeError("DDP replicas diverged: parameters differ between ranks")
+
+
+def _local_worker(rank: int, world_size: int, port: int, cfg_dict: dict[str, Any],
+                  resume: str | None) -> None:
+    os.environ.update({"MASTER_ADDR": "127.0.0.1", "MASTER_PORT": str(port), "RANK": str(rank),
+                       "LOCAL_RANK": str(rank), "WORLD_SIZE": str(world_size)})
+    train(TrainConfig.from_dict(cfg_dict), resume=resume)
+
+
+def spawn_local(cfg: TrainConfig, world_size: int, resume: str | None = None) -> None:
+    """Train with ``world_size`` local processes (DDP over gloo) without torchrun."""
+    import socket
+
+    import torch.multiprocessing as mp
+
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    mp.spawn(_local_worker, args=(world_size, port, cfg.to_dict(), resume), nprocs=world_size,
+             join=True)
+
+
 def _json_line(record: dict[str, Any]) -> str:
     clean = {k: (None if isinstance(v, float) and not math.isfinite(v) else v)
              for k, v in record.items()}
@@ -169,9 +199,16 @@ def _json_line(record: dict[str, Any]) -> str:
 
 def train(cfg: TrainConfig, resume: str | Path | None = None,
           train_source: SceneSource | None = None,
-          val_source: SceneSource | None = None) -> TrainResult:
+          val_source: SceneSource | None = None, stop_at_step: int | None = None,
+          max_minutes: float | None = None) -> TrainResult:
     """Train ``cfg`` to ``cfg.steps`` steps, resuming from ``resume`` (a checkpoint path,
-    or "auto" for ``output_dir/last.pt`` when it exists)."""
+    or "auto" for ``output_dir/last.pt`` when it exists).
+
+    ``stop_at_step`` / ``max_minutes`` end this session early (a checkpoint is written
+    where it stops) without changing the schedule, which always spans ``cfg.steps``; a
+    later call with ``resume="auto"`` continues exactly where this one stopped.
+    """
+    session_start = time.perf_counter()
     rank, world, created_group = init_distributed()
     if cfg.num_threads:
         torch.set_num_threads(cfg.num_threads)
@@ -250,6 +287,13 @@ def train(cfg: TrainConfig, resume: str | Path | None = None,
         bar.update(1)
         bar.set_postfix(loss=f"{terms['loss']:.4f}")
         final = done == cfg.steps
+        out_of_time = max_minutes is not None and (
+            time.perf_counter() - session_start) > 60.0 * max_minutes
+        if world > 1 and max_minutes is not None:
+            flag = torch.tensor([float(out_of_time)])
+            dist.all_reduce(flag, op=dist.ReduceOp.MAX)
+            out_of_time = bool(flag.item())
+        stopping = out_of_time or (stop_at_step is not None and done >= stop_at_step)
         if is_main and (done % cfg.log_every == 0 or final):
             record = {"kind": "train", "step": done, **terms,
                       "lr": scheduler.get_last_lr()[0], "gamma": gamma,
@@ -274,7 +318,7 @@ def train(cfg: TrainConfig, resume: str | Path | None = None,
                 save_checkpoint(result.best_checkpoint, module, optimizer, scheduler, cfg, done,
                                 {**facts, "wall_time_s": wall_time_s, "best_value": best_value,
                                  "metrics": val})
-        if done % cfg.checkpoint_every == 0 or final:
+        if done % cfg.checkpoint_every == 0 or final or stopping:
             if is_main:
                 extra = {**facts, "wall_time_s": wall_time_s, "best_value": best_value,
                          "scenes_seen": done * cfg.batch_size * world,
@@ -288,7 +332,12 @@ def train(cfg: TrainConfig, resume: str | Path | None = None,
                     old.unlink()
             if world > 1:
                 dist.barrier()
+        if stopping and not final:
+            logger.info("stopping this session at step %d of %d", done, cfg.steps)
+            break
     bar.close()
+    if world > 1:
+        _check_replicas_agree(module)
     if step_times:
         result.mean_step_time_s = float(np.mean(step_times))
     if is_main:

@@ -31,6 +31,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", required=True, help="training config (YAML or JSON)")
     parser.add_argument("--resume", default=None,
                         help="checkpoint to resume from, or 'auto' for OUTPUT_DIR/last.pt")
+    parser.add_argument("--stop-at-step", type=int, default=None,
+                        help="end this session at this step (checkpointed; resume later)")
+    parser.add_argument("--max-minutes", type=float, default=None,
+                        help="end this session after this many minutes (checkpointed)")
     parser.add_argument("--output-dir", default=None, help="override the config's output_dir")
     parser.add_argument("--data", default=None, help="override the config's data.root")
     parser.add_argument("--set", dest="overrides", action="append", type=_override, default=[],
@@ -46,7 +50,8 @@ def run(args: argparse.Namespace) -> int:
     if args.data:
         overrides["data.root"] = args.data
     cfg = load_config(args.config, overrides)
-    result = train(cfg, resume=args.resume)
+    result = train(cfg, resume=args.resume, stop_at_step=args.stop_at_step,
+                   max_minutes=args.max_minutes)
     print(f"trained to step {result.step}; mean step {result.mean_step_time_s:.3f} s; "
           f"last checkpoint {result.last_checkpoint}; best {result.best_checkpoint}")
     if result.val_metrics:

@@ -1,0 +1,92 @@
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from model_export.config import TrainConfig, load_config
+from model_export.train import spawn_local, train
+from model_export.train_data import stream_indices
+
+
+def _log(out_dir, kind="train"):
+    lines = (Path(out_dir) / "log.jsonl").read_text().splitlines()
+    return [r for r in map(json.loads, lines) if r["kind"] == kind]
+
+
+def test_config_round_trips_through_dict_yaml_and_json(tiny_run, tmp_path):
+    cfg = tiny_run()
+    assert TrainConfig.from_dict(cfg.to_dict()) == cfg
+    cfg.save(tmp_path / "c.yaml")
+    cfg.save(tmp_path / "c.json")
+    assert load_config(tmp_path / "c.yaml") == cfg == load_config(tmp_path / "c.json")
+
+
+def test_config_rejects_unknown_keys(tiny_run):
+    with pytest.raises(ValueError, match="extra"):
+        TrainConfig.from_dict({**tiny_run().to_dict(), "learning_rate": 1.0})
+
+
+def test_stream_indices_cover_each_epoch_once_across_ranks():
+    n, batch, world = 10, 2, 2
+    seen = [i for step in range(5) for rank in range(world)
+            for i in stream_indices(step, rank, world, batch, n, seed=3)]
+    assert sorted(seen[:n]) == list(range(n))
+    assert sorted(seen[n:]) == list(range(n)) and seen[:n] != seen[n:]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("sampler", ["selection", "chamfer", "none"])
+def test_tiny_training_loss_falls(sampler, tiny_run):
+    # Four fixed scenes without augmentation at a constant rate: the net must fit them.
+    cfg = tiny_run(sampler, sampler=sampler, steps=60, log_every=1, eval_every=60,
+                   checkpoint_every=60, **{"data.procedural_train_scenes": 4,
+                                           "data.augment_rotate_z": False,
+                                           "optim.min_lr_ratio": 1.0})
+    result = train(cfg)
+    losses = [r["loss"] for r in _log(cfg.output_dir)]
+    assert len(losses) == 60
+    assert np.mean(losses[-10:]) < 0.7 * np.mean(losses[:10])
+    out = Path(cfg.output_dir)
+    for name in ("config.yaml", "last.pt", "loss.png", "precision_recall_val.png"):
+        assert (out / name).is_file(), name
+    assert load_config(out / "config.yaml") == cfg
+    assert result.val_metrics and "classifier_f1" in result.val_metrics
+
+
+def test_resume_gives_the_same_weights_as_an_uninterrupted_run(tiny_run):
+    full = tiny_run("full", steps=8, checkpoint_every=4, eval_every=100, log_every=100)
+    train(full)
+    first = tiny_run("split", steps=8, checkpoint_every=4, eval_every=100, log_every=100)
+    # Interrupted after 3 steps (between periodic checkpoints), then resumed.
+    stopped = train(first, stop_at_step=3)
+    assert stopped.step == 3
+    resumed = train(first, resume="auto")
+    assert resumed.step == 8
+    a = torch.load(Path(full.output_dir) / "last.pt", weights_only=False)
+    b = torch.load(Path(first.output_dir) / "last.pt", weights_only=False)
+    assert a["step"] == b["step"] == 8
+    for key, value in a["model"].items():
+        assert torch.equal(value, b["model"][key]), key
+    assert a["scheduler"]["last_epoch"] == b["scheduler"]["last_epoch"]
+
+
+def test_checkpoint_carries_what_export_reads(tiny_run):
+    cfg = tiny_run(steps=2, checkpoint_every=2, eval_every=2)
+    train(cfg)
+    ckpt = torch.load(Path(cfg.output_dir) / "last.pt", weights_only=False)
+    assert TrainConfig.from_dict(ckpt["config"]) == cfg
+    assert {"model", "optimizer", "scheduler", "rng", "step", "quality_threshold",
+            "wall_time_s", "metrics"} <= set(ckpt)
+    assert any(k.startswith("net.backbone.") for k in ckpt["model"])
+
+
+@pytest.mark.slow
+def test_two_process_ddp_training_runs_and_replicas_agree(tiny_run):
+    # train() all-reduces the final weights and raises if the two ranks differ.
+    cfg = tiny_run("ddp", steps=6, checkpoint_every=6, eval_every=6, log_every=3)
+    spawn_local(cfg, world_size=2)
+    ckpt = torch.load(Path(cfg.output_dir) / "last.pt", weights_only=False)
+    assert ckpt["step"] == 6 and ckpt["scenes_seen"] == 6 * cfg.batch_size * 2
+    assert [r["step"] for r in _log(cfg.output_dir)] == [3, 6]
