@@ -56,6 +56,14 @@ _ERROR_RESPONSES: dict[int | str, dict[str, Any]] = {
 }
 
 
+def unit_vector(values: list[float]) -> np.ndarray:
+    """(3,) float64 unit vector along ``values`` (finite, non-zero), for any magnitude:
+    scaling by the largest component first keeps the norm from overflowing."""
+    vector = np.asarray(values, dtype=np.float64)
+    vector = vector / np.max(np.abs(vector))
+    return vector / np.linalg.norm(vector)
+
+
 def build_params(options: schemas.PredictOptions, mask: np.ndarray | None) -> PredictParams:
     """Domain parameters (SI units, base frame, numpy) from the validated options."""
     workspace = options.workspace
@@ -77,9 +85,7 @@ def build_params(options: schemas.PredictOptions, mask: np.ndarray | None) -> Pr
         ),
         max_approach_angle_deg=options.max_approach_angle_deg,
         approach_axis_base=(
-            None if options.approach_axis is None
-            else np.asarray(options.approach_axis, np.float64)
-            / np.linalg.norm(options.approach_axis)
+            None if options.approach_axis is None else unit_vector(options.approach_axis)
         ),
         cup_radius_m=options.cup_radius,
     )

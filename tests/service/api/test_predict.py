@@ -162,3 +162,13 @@ def test_all_invalid_depth_is_200_with_no_grasps(client, h) -> None:
     assert response.status_code == 200
     assert response.json()["grasps"] == []
     assert response.json()["warnings"]
+
+
+def test_approach_axis_of_extreme_magnitude_is_normalised(h) -> None:
+    axis = [1e-300, 1.7e19, -1.7976931348623157e308]
+    with h.probe_client() as (client, stack):
+        response = client.post("/v1/predict", json=h.json_request(
+            approach_axis=axis, max_approach_angle_deg=30.0))
+        assert response.status_code == 200, response.text
+        params = stack.predictors[0].calls[-1]
+    np.testing.assert_allclose(params.approach_axis_base, [0.0, 0.0, -1.0], atol=1e-12)
