@@ -9,6 +9,8 @@ import zlib
 
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 
 def _png_claiming(width: int, height: int) -> bytes:
@@ -307,3 +309,31 @@ def test_server_keeps_answering_after_bad_input(client, h) -> None:
                            headers={"Content-Type": "application/json"}).status_code == 422
     assert client.get("/healthz").status_code == 200
     assert client.post("/v1/predict", json=h.json_request()).status_code == 200
+
+
+FUZZ_EXAMPLES = 40
+
+
+@settings(max_examples=FUZZ_EXAMPLES, deadline=None, derandomize=True,
+          suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(data=st.binary(max_size=256), encoding=st.sampled_from(["png", "npy", "raw"]),
+       mask=st.one_of(st.none(), st.binary(max_size=64)))
+def test_fuzzed_image_bytes_never_give_a_server_error(client, h, data: bytes, encoding: str,
+                                                      mask: bytes | None) -> None:
+    depth = {"encoding": encoding, "data": h.b64(data) if data else "AA=="}
+    if encoding == "raw":
+        depth.update(dtype="uint16", width=h.WIDTH, height=h.HEIGHT)
+    extra = {"mask": h.b64(mask)} if mask else {}
+    response = client.post("/v1/predict", json=h.json_request(depth, **extra))
+    assert response.status_code in (200, 400, 413, 422), response.text
+    if response.status_code != 200:
+        h.assert_error(response, response.status_code)
+
+
+@settings(max_examples=FUZZ_EXAMPLES, deadline=None, derandomize=True,
+          suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(data=st.binary(max_size=256))
+def test_fuzzed_multipart_file_never_gives_a_server_error(client, h, data: bytes) -> None:
+    response = client.post("/v1/predict", files={"depth": ("depth", data)},
+                           data={"request": json.dumps({"intrinsics": h.INTRINSICS})})
+    assert response.status_code in (200, 400, 413, 422), response.text
