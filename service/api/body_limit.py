@@ -18,8 +18,14 @@ from service.errors import DecodeError, PayloadTooLargeError
 REJECT_REASON = "body_too_large"
 
 
+#: The rest of an over-limit body is never read, so the connection cannot be reused.
+CLOSE_CONNECTION = {"Connection": "close"}
+
+
 class BodyTooLargeError(PayloadTooLargeError):
     """Raised from ``receive`` when the body grows past the limit."""
+
+    headers = CLOSE_CONNECTION
 
 
 class BodyLimitMiddleware:
@@ -48,17 +54,16 @@ class BodyLimitMiddleware:
                 if length < 0:
                     raise ValueError(declared)
             except ValueError:
-                exc: Exception = DecodeError("is not a valid length", field="Content-Length")
-                await error_response(400, DecodeError.code, str(exc), request_id)(
+                invalid = DecodeError("is not a valid length", field="Content-Length")
+                await error_response(400, invalid.code, invalid.message, request_id)(
                     scope, receive, send
                 )
                 return
             if length > self.max_body_bytes:
                 self.metrics.reject(REJECT_REASON)
                 too_large = self._too_large(f"{length} bytes")
-                # Not reading the body: tell the client this connection is done with.
                 await error_response(413, too_large.code, too_large.message, request_id,
-                                     headers={"Connection": "close"})(scope, receive, send)
+                                     headers=CLOSE_CONNECTION)(scope, receive, send)
                 return
 
         received = 0
@@ -86,4 +91,4 @@ class BodyLimitMiddleware:
             if started:
                 raise
             await error_response(413, exc.code, exc.message, request_id,
-                                 headers={"Connection": "close"})(scope, receive, send)
+                                 headers=CLOSE_CONNECTION)(scope, receive, send)

@@ -43,6 +43,8 @@ _PYDANTIC_VALUE_ERROR_PREFIX = "Value error, "
 _LOCATION_ROOTS = frozenset({"body", "query", "path", "header", "cookie"})
 #: At most this many validation problems are spelled out in one message.
 MAX_LISTED_ERRORS = 5
+#: Longest request path repeated in a 404/405 message.
+MAX_ECHOED_PATH = 200
 #: Header carrying the request id, in and out.
 REQUEST_ID_HEADER = "X-Request-ID"
 UNKNOWN_REQUEST_ID = "unknown"
@@ -141,12 +143,22 @@ async def _on_validation_error(request: Request, exc: Exception) -> JSONResponse
     )
 
 
+def _http_error_message(request: Request, exc: StarletteHTTPException) -> str:
+    path = request.url.path[:MAX_ECHOED_PATH]
+    if exc.status_code == 404:
+        return f"{path}: no such endpoint"
+    if exc.status_code == 405:
+        allowed = (exc.headers or {}).get("Allow", "")
+        return f"{path}: method {request.method} is not allowed (allowed: {allowed})"
+    return str(exc.detail)
+
+
 async def _on_http_error(request: Request, exc: Exception) -> JSONResponse:
     assert isinstance(exc, StarletteHTTPException)
     code = _HTTP_CODES.get(exc.status_code, f"http_{exc.status_code}")
     return error_response(
-        exc.status_code, code, str(exc.detail), request_id_of(request.scope.get("state")),
-        headers=exc.headers,
+        exc.status_code, code, _http_error_message(request, exc),
+        request_id_of(request.scope.get("state")), headers=exc.headers,
     )
 
 

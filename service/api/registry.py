@@ -20,7 +20,7 @@ import logging
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any, Final, Literal, Protocol
 
 from service import schemas
 from service.errors import InvalidFieldError, ServiceUnavailableError
@@ -29,8 +29,9 @@ from service.types import ModelIdentity, Prediction, PredictParams
 
 logger = logging.getLogger(__name__)
 
-POLICY_LEARNED = "learned"
-POLICY_ANALYTIC = "analytic"
+PolicyName = Literal["learned", "analytic"]
+POLICY_LEARNED: Final = "learned"
+POLICY_ANALYTIC: Final = "analytic"
 #: A directory holding this file is one model (the export's manifest).
 MANIFEST_FILE = "manifest.json"
 CODE_MODEL_UNAVAILABLE = "model_unavailable"
@@ -130,12 +131,13 @@ def discover_model_dirs(model_dir: Path, names: Sequence[str]) -> tuple[list[Pat
 class PolicyRegistry:
     """Loaded policies and models, and the predictors that answer with them."""
 
-    default_policy: str
+    default_policy: PolicyName
     analytic: Any | None
     analytic_identity: ModelIdentity | None
     models: dict[str, LoadedModel]
     default_model: str | None
     problems: list[str] = field(default_factory=list)
+    retry_after_s: float = 1.0
     predictor_factory: PredictorFactory = default_predictor_factory
     _predictors: dict[str | None, PredictorLike] = field(default_factory=dict, repr=False)
 
@@ -174,7 +176,7 @@ class PolicyRegistry:
                 logger.info("model %s version %s sha256 %s loaded from %s",
                             loaded.name, loaded.card.version, loaded.card.sha256, directory)
 
-        default_policy = settings.default_policy or (
+        default_policy: PolicyName = settings.default_policy or (
             POLICY_LEARNED if settings.model_dir is not None else POLICY_ANALYTIC
         )
         default_model = settings.default_model
@@ -189,6 +191,7 @@ class PolicyRegistry:
             models=models,
             default_model=default_model,
             problems=problems,
+            retry_after_s=settings.retry_after_s,
             predictor_factory=predictor_factory,
         )
         registry._build_predictors()
@@ -230,7 +233,8 @@ class PolicyRegistry:
             predictor = self._predictors.get(None)
             if predictor is None:
                 raise ServiceUnavailableError("the analytic policy is not available",
-                                              code=CODE_MODEL_UNAVAILABLE)
+                                              code=CODE_MODEL_UNAVAILABLE,
+                                              retry_after_s=self.retry_after_s)
             return chosen, predictor
         name = model or self.default_model
         if model is not None and model not in self.models:
@@ -243,6 +247,7 @@ class PolicyRegistry:
                 f"policy 'learned' is not available ({reason}); "
                 "'policy': 'analytic' can still be answered",
                 code=CODE_MODEL_UNAVAILABLE,
+                retry_after_s=self.retry_after_s,
             )
         return chosen, self._predictors[name]
 

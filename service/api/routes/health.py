@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from fastapi import APIRouter, Request, Response
 
-from service.api.deps import MetricsDep
+from service.api.deps import STARTING_MESSAGE, MetricsDep
 from service.api.metrics import METRICS_CONTENT_TYPE
 from service.api.registry import CODE_NOT_READY, PolicyRegistry
 from service.errors import ServiceUnavailableError
@@ -14,7 +14,6 @@ router = APIRouter(tags=["health"])
 
 STATUS_OK = "ok"
 STATUS_READY = "ready"
-STARTING_REASON = "the service is starting; models are not loaded yet"
 
 
 @router.get("/healthz", response_model=HealthResponse, summary="Liveness")
@@ -33,7 +32,7 @@ def readyz(request: Request, metrics: MetricsDep) -> HealthResponse:
     """200 once the default policy can answer (a verified learned model where one is
     configured); 503 ``not_ready`` with the reason (missing or corrupted model) before."""
     registry: PolicyRegistry | None = getattr(request.app.state, "registry", None)
-    ready, reason = (False, STARTING_REASON) if registry is None else registry.readiness()
+    ready, reason = (False, STARTING_MESSAGE) if registry is None else registry.readiness()
     metrics.ready.set(1 if ready else 0)
     if not ready:
         raise ServiceUnavailableError(reason, code=CODE_NOT_READY,

@@ -337,3 +337,8 @@ def test_fuzzed_multipart_file_never_gives_a_server_error(client, h, data: bytes
     response = client.post("/v1/predict", files={"depth": ("depth", data)},
                            data={"request": json.dumps({"intrinsics": h.INTRINSICS})})
     assert response.status_code in (200, 400, 413, 422), response.text
+
+
+def test_404_and_405_messages_name_the_path(client, h) -> None:
+    h.assert_error(client.get("/v1/nothing"), 404, names="/v1/nothing: no such endpoint")
+    h.assert_error(client.delete("/v1/models"), 405, names="method DELETE is not allowed")
