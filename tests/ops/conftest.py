@@ -51,20 +51,33 @@ def load_benchmark() -> ModuleType:
     return load_module("ops_load_benchmark", REPO_ROOT / "benchmarks" / "load.py")
 
 
-def _asgi_statuses(app, paths: Iterable[str]) -> dict[str, int]:
-    """Status of ``GET path`` for each path, through the app with its lifespan run."""
+def _asgi_responses(app, requests: Iterable[tuple[str, str, dict]]) -> list:
+    """``httpx.Response`` of each ``(method, path, httpx kwargs)``, through the app with
+    its lifespan run (startup once, then every request, then shutdown)."""
     import httpx
 
-    async def fetch() -> dict[str, int]:
+    async def fetch() -> list:
         async with app.router.lifespan_context(app):
             transport = httpx.ASGITransport(app=app)
             async with httpx.AsyncClient(transport=transport, base_url="http://ops") as client:
-                return {path: (await client.get(path)).status_code for path in paths}
+                return [await client.request(m, path, **kw) for m, path, kw in requests]
 
     return asyncio.run(fetch())
+
+
+def _asgi_statuses(app, paths: Iterable[str]) -> dict[str, int]:
+    paths = list(paths)
+    responses = _asgi_responses(app, [("GET", path, {}) for path in paths])
+    return {path: response.status_code for path, response in zip(paths, responses, strict=True)}
 
 
 @pytest.fixture(scope="session")
 def asgi_statuses():
     """``asgi_statuses(app, paths)``: status of ``GET path`` through the app, lifespan run."""
     return _asgi_statuses
+
+
+@pytest.fixture(scope="session")
+def asgi_responses():
+    """``asgi_responses(app, [(method, path, kwargs), ...])``: responses through the app."""
+    return _asgi_responses

@@ -1,0 +1,281 @@
+"""Property-based fuzzing of the HTTP API against its own OpenAPI document.
+
+Schemathesis reads ``/openapi.json`` from the real app (in process, through ASGI, with
+the lifespan run, the real analytic policy loaded) and generates requests for every
+operation: schema-valid ones and, in its coverage phase, boundary and invalid ones.
+Every response is checked for server errors and against the document (status codes,
+content types, headers, response schemas). Bounded: ``MAX_EXAMPLES`` fuzzed examples
+per operation, plus the coverage phase's deterministic cases, counted below.
+"""
+
+from __future__ import annotations
+
+import os
+from collections import Counter
+
+import pytest
+
+schemathesis = pytest.importorskip("schemathesis")
+app_module = pytest.importorskip("service.api.app", reason="service extra not installed")
+
+import base64  # noqa: E402
+import io  # noqa: E402
+import math  # noqa: E402
+
+import numpy as np  # noqa: E402
+from hypothesis import HealthCheck, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+from hypothesis.extra.numpy import arrays  # noqa: E402
+from PIL import Image  # noqa: E402
+from schemathesis.checks import not_a_server_error  # noqa: E402
+from schemathesis.config import SchemathesisConfig  # noqa: E402
+
+from service.settings import Settings  # noqa: E402
+
+pytestmark = [
+    pytest.mark.slow,
+    # Schemathesis 4 imports Starlette's TestClient module, which warns at import
+    # time that it wants httpx2; the fuzzing here uses schemathesis' own ASGI client.
+    pytest.mark.filterwarnings("ignore:.*httpx2.*:DeprecationWarning"),
+]
+
+#: Fuzzed (Hypothesis) examples per operation.
+MAX_EXAMPLES = 40
+#: Fixed, so CI failures reproduce; set SUCTION_GRASP_FUZZ_SEED to explore other inputs.
+SEED = int(os.environ.get("SUCTION_GRASP_FUZZ_SEED", "20261214"))
+#: Statuses the API documents for schema-valid requests it still refuses: the schema
+#: cannot say that base64 must decode to an image, or that the image must match the
+#: intrinsics (400, 422), nor the configured size limits (413).
+SEMANTIC_REJECTIONS = ["400", "413", "422"]
+
+#: Where a learned model to fuzz with may be named (an export bundle directory).
+MODEL_DIR = os.environ.get("SUCTION_GRASP_FUZZ_MODEL_DIR") or None
+#: The one 503 a sequential fuzz may meet: the request asked for the learned policy
+#: and no learned model is loaded (API.md: "503 while no model is loaded").
+CODE_MODEL_UNAVAILABLE = "model_unavailable"
+
+CONFIG = SchemathesisConfig.from_dict(
+    {
+        "seed": SEED,
+        "generation": {"max-examples": MAX_EXAMPLES},
+        "phases": {"stateful": {"enabled": False}},
+        "checks": {
+            "positive_data_acceptance": {
+                # 503 only for the unloaded learned model, which the 5xx check pins down.
+                "expected-statuses": ["2xx", "401", *SEMANTIC_REJECTIONS, "503"],
+            },
+        },
+    }
+)
+
+#: Examples actually sent, by operation label; read by the last test.
+SENT: Counter[str] = Counter()
+STATUSES: Counter[int] = Counter()
+#: 503s for the learned policy while no learned model is loaded.
+UNLOADED_MODEL_503: Counter[str] = Counter()
+#: 200 answers of the decodable run, with and without grasps.
+DECODABLE_OK: Counter[str] = Counter()
+
+
+def _requested_policy(case) -> object:
+    """The ``policy`` field of a predict body, JSON or multipart; None if unreadable."""
+    body = case.body if isinstance(case.body, dict) else {}
+    options = body.get("request", body)
+    return options.get("policy") if isinstance(options, dict) else None
+
+
+def no_server_error(ctx, response, case) -> None:
+    """No 5xx at all, but for 503 ``model_unavailable`` to a request for the learned
+    policy when none is loaded (with Retry-After and the error body)."""
+    if response.status_code < 500:
+        return None
+    if MODEL_DIR is None and response.status_code == 503:
+        error = response.json().get("error", {})
+        if (error.get("code") == CODE_MODEL_UNAVAILABLE and _requested_policy(case) == "learned"
+                and "retry-after" in {k.lower() for k in response.headers}):
+            UNLOADED_MODEL_503[case.operation.label] += 1
+            return None
+    raise AssertionError(f"server error {response.status_code}: {response.text[:1000]}")
+
+
+#: Fuzzed examples of the second run, whose depth images decode (see below).
+MAX_DECODABLE_EXAMPLES = 150
+#: Image sizes of that run, pixels: small, so the real policy answers in milliseconds.
+IMAGE_SIDE_PX = (4, 48)
+#: Millimetre depths of that run's pixels (0 = no reading).
+DEPTH_MM = (0, 3000)
+#: Camera poses of that run's plausible requests: identity (camera frame), and a
+#: camera 0.6 m above the table looking straight down (base +z up).
+PLAUSIBLE_POSES = (
+    [[1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]],
+    [[1.0, 0.0, 0.0, 0.0], [0.0, -1.0, 0.0, 0.0], [0.0, 0.0, -1.0, 0.6], [0.0, 0.0, 0.0, 1.0]],
+)
+#: Largest magnitude whose square is finite in float64.
+MAX_SQUARABLE = 1e154
+DECODABLE_CONFIG = SchemathesisConfig.from_dict(
+    {
+        "seed": SEED,
+        "generation": {"max-examples": MAX_DECODABLE_EXAMPLES, "mode": "positive"},
+        "phases": {
+            "examples": {"enabled": False},
+            "coverage": {"enabled": False},
+            "stateful": {"enabled": False},
+        },
+        "checks": {
+            "positive_data_acceptance": {
+                "expected-statuses": ["2xx", *SEMANTIC_REJECTIONS, "503"],
+            },
+        },
+    }
+)
+
+
+def _app():
+    # Production limits, auth off (as on a lab bench); the real analytic policy, and
+    # the learned one when SUCTION_GRASP_FUZZ_MODEL_DIR names a bundle.
+    return app_module.create_app(
+        Settings(auth_enabled=False, log_level="WARNING", model_dir=MODEL_DIR)
+    )
+
+
+# Built at collection: schemathesis' fixture-based (lazy) loader does not run on pytest 9.
+APP = _app()
+schema = schemathesis.openapi.from_asgi("/openapi.json", APP, config=CONFIG)
+decodable_schema = schemathesis.openapi.from_asgi(
+    "/openapi.json", APP, config=DECODABLE_CONFIG
+).include(path="/v1/predict", method="POST")
+
+
+def _png_b64(depth_mm: np.ndarray) -> str:
+    buffer = io.BytesIO()
+    Image.fromarray(depth_mm).save(buffer, format="PNG")
+    return base64.b64encode(buffer.getvalue()).decode("ascii")
+
+
+def _normable(vector: list[float]) -> bool:
+    """Whether the Euclidean norm of ``vector`` is finite in float64."""
+    return math.isfinite(sum(v * v for v in vector)) if all(
+        abs(v) < MAX_SQUARABLE for v in vector) else False
+
+
+@st.composite
+def _decodable_depth(draw, body: dict) -> dict:
+    """``body`` with a depth image that decodes and intrinsics of its size.
+
+    Everything else the schema let Hypothesis draw (ROI, workspace, exclude regions,
+    top_k, cup radius, ...) stays, so the real policy runs on fuzzed options. Focal
+    lengths and the extrinsics are either the drawn ones (mostly refused, 422) or
+    plausible ones, so that a good share of requests reaches the predictor.
+    """
+    height = draw(st.integers(*IMAGE_SIDE_PX))
+    width = draw(st.integers(*IMAGE_SIDE_PX))
+    depth_mm = draw(arrays(np.uint16, (height, width), elements=st.integers(*DEPTH_MM)))
+    intrinsics = dict(body["intrinsics"], width=width, height=height)
+    fuzzed = dict(body, depth={"encoding": "png", "data": _png_b64(depth_mm), "scale": 0.001},
+                  intrinsics=intrinsics)
+    if draw(st.integers(0, 3)):  # three in four: a plausible camera
+        focal_px = draw(st.floats(width / 4, width * 4))
+        intrinsics.update(fx=focal_px, fy=focal_px, cx=(width - 1) / 2, cy=(height - 1) / 2,
+                          skew=0.0)
+        fuzzed["camera_to_base"] = draw(st.sampled_from(PLAUSIBLE_POSES))
+        for name in ("workspace", "depth_range"):
+            if draw(st.booleans()):
+                fuzzed.pop(name, None)
+    # A known defect, pinned by test_far_exclude_region_is_not_a_server_error, is kept
+    # out of this run so that it can look for others: exclude positions whose squared
+    # distance overflows float64.
+    fuzzed["exclude"] = [
+        region if _normable(region["position"]) else dict(region, position=[0.0, 0.0, 0.0])
+        for region in fuzzed.get("exclude", [])
+    ]
+    if "mask" in fuzzed and draw(st.booleans()):
+        mask = draw(arrays(np.uint8, (height, width), elements=st.sampled_from([0, 255])))
+        fuzzed["mask"] = _png_b64(mask)
+    return fuzzed
+
+
+@decodable_schema.hook
+def flatmap_body(context, body):
+    if isinstance(body, dict) and isinstance(body.get("intrinsics"), dict) and "depth" in body:
+        return _decodable_depth(body)
+    return st.just(body)
+
+
+@schema.parametrize()
+@settings(
+    deadline=None,
+    suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much,
+                           HealthCheck.data_too_large],
+)
+def test_api_conforms_to_its_schema(case):
+    response = case.call_and_validate(
+        excluded_checks=[not_a_server_error], additional_checks=[no_server_error]
+    )
+    SENT[case.operation.label] += 1
+    STATUSES[response.status_code] += 1
+
+
+@decodable_schema.parametrize()
+@settings(
+    deadline=None,
+    suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much,
+                           HealthCheck.data_too_large],
+)
+def test_predict_with_decodable_images_conforms_to_its_schema(case):
+    response = case.call_and_validate(
+        excluded_checks=[not_a_server_error], additional_checks=[no_server_error]
+    )
+    SENT["decodable " + case.operation.label] += 1
+    STATUSES[response.status_code] += 1
+    if response.status_code == 200:
+        DECODABLE_OK.update(["200", "with grasps" if response.json()["grasps"] else "empty"])
+
+
+def test_every_operation_was_fuzzed():
+    print(f"\nexamples per operation: {dict(SENT)}; total {sum(SENT.values())}; "
+          f"statuses {dict(sorted(STATUSES.items()))}; "
+          f"503 for the unloaded learned model: {dict(UNLOADED_MODEL_503)}; "
+          f"decodable predict answers: {dict(DECODABLE_OK)}")
+    labels = {result.ok().label for result in schema.get_all_operations()}
+    assert labels and labels <= set(SENT), f"not fuzzed: {labels - set(SENT)}"
+    # The decodable run must reach the predictor and get answers validated.
+    assert DECODABLE_OK["200"] >= 1
+    server_errors = sum(n for status, n in STATUSES.items() if status >= 500)
+    assert server_errors == sum(UNLOADED_MODEL_503.values())
+
+
+def test_huge_approach_axis_is_not_a_server_error(asgi_responses):
+    # Found by the decodable fuzz run (the norm of such an axis overflowed float64).
+    body = dict(_plane_request(), approach_axis=[1e-300, 1.7e19, -1.7976931348623157e308],
+                max_approach_angle_deg=30.0)
+    (response,) = asgi_responses(_app(), [("POST", "/v1/predict", {"json": body})])
+    assert response.status_code < 500, response.text
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="found by the decodable fuzz run: pose.ranking.excluded_mask squares distances "
+    "to exclude positions near 1e200 (schema-valid) and overflows: a 500 under "
+    "warnings-as-errors (the answer is right otherwise). Remove this mark once fixed.",
+)
+def test_far_exclude_region_is_not_a_server_error(asgi_responses):
+    body = dict(_plane_request(), exclude=[{"position": [2.3e217, 0.0, 0.0], "radius": 1.0}])
+    (response,) = asgi_responses(_app(), [("POST", "/v1/predict", {"json": body})])
+    assert response.status_code < 500, response.text
+
+
+def _plane_request() -> dict:
+    """A predict body whose depth is a plane 0.8 m in front of the camera."""
+    depth_mm = np.full((24, 32), 800, dtype=np.uint16)
+    return {
+        "depth": {"encoding": "png", "data": _png_b64(depth_mm)},
+        "intrinsics": {"fx": 30.0, "fy": 30.0, "cx": 15.5, "cy": 11.5, "width": 32,
+                       "height": 24},
+        "policy": "analytic",
+    }
+
+
+def test_plane_request_is_answered(asgi_responses):
+    # The two xfail tests above fail for their defect alone, not for a bad request.
+    (response,) = asgi_responses(_app(), [("POST", "/v1/predict", {"json": _plane_request()})])
+    assert response.status_code == 200, response.text
