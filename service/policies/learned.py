@@ -20,10 +20,14 @@ from __future__ import annotations
 
 import logging
 import time
+from dataclasses import dataclass, replace
+
 import numpy as np
 
+from service.geometry.normals import plane_fit_normals
 from service.geometry.plane import dominant_plane
 from service.geometry.preprocess import Cloud, PreprocessParams, sample_network_input
+from service.geometry.sampling import fps_with_padding
 from service.inference.manifest import ModelBundle
 from service.policies import PolicyCandidates
 from service.policies.analytic import WARN_UP_FROM_CAMERA, WARN_UP_FROM_PLANE
@@ -31,7 +35,19 @@ from service.types import ModelIdentity
 
 logger = logging.getLogger(__name__)
 
+try:  # exact bucket-based FPS (compiled); optional, the plain loop is the fallback
+    import fpsample as _fpsample
+except ImportError:  # pragma: no cover - depends on the installation
+    _fpsample = None
+
 POLICY_NAME = "learned"
+#: ``PreprocessParams.normal_method`` values: every point by Open3D; toward the camera
+#: (placeholders, for consumers that fit normals where they need them).
+NORMALS_FULL_CLOUD = "open3d"
+NORMALS_DEFERRED = "view"
+#: Height of fpsample's KD-tree (buckets of 2**h points); 5 measured fastest here for
+#: 8k-35k point clouds and 1-4k samples.
+FPS_BUCKET_TREE_HEIGHT = 5
 
 #: Support-plane search of camera-frame requests (as the analytic policy's defaults).
 SUPPORT_DISTANCE_M = 0.006
@@ -99,62 +115,134 @@ def unique_best(indices: np.ndarray, scores: np.ndarray) -> tuple[np.ndarray, np
     return best_idx[ranking], best_scores[ranking]
 
 
+def fast_fps_order(points_m: np.ndarray, num_points: int) -> np.ndarray:
+    """Exact farthest-point order of ``num_points`` rows of ``points_m`` (N, 3), int64.
+
+    With ``fpsample`` installed and more points than asked for, its bucket (QuickFPS)
+    algorithm: the same greedy farthest-point rule as
+    ``service.geometry.sampling.farthest_point_sampling``, but it skips the buckets a
+    new centre cannot change, so its cost falls from O(N * n) toward O(N log n). Its
+    start point is its own (deterministic for a given cloud), which training does not
+    depend on: the data engine's starts are arbitrary too. Otherwise, and for clouds no
+    larger than ``num_points`` (cyclic padding), the shared implementation.
+    """
+    num = points_m.shape[0]
+    if _fpsample is None or num <= num_points:
+        return fps_with_padding(points_m, num_points)
+    pool = np.ascontiguousarray(points_m, dtype=np.float32)
+    order = _fpsample.bucket_fps_kdline_sampling(pool, num_points, h=FPS_BUCKET_TREE_HEIGHT,
+                                                 start_idx=0)
+    return np.asarray(order, dtype=np.int64)
+
+
+@dataclass(frozen=True)
+class FastPath:
+    """Serving shortcuts that give the network the same input as the full pipeline.
+
+    ``lazy_normals``: preprocess without normals (``normal_method="view"``) and fit them
+    only at the network's input points, with the manifest's radius and neighbour cap on
+    the same voxelised cloud: the PCA of the same neighbours, so the same normals as
+    Open3D's estimate over every point (measured within 0.03 degrees), at a fraction of
+    the cost. ``bucket_fps``: ``fast_fps_order`` instead of the plain greedy loop.
+    """
+
+    lazy_normals: bool = True
+    bucket_fps: bool = True
+
+
 class LearnedPolicy:
     """Scores a preprocessed cloud with one loaded, verified ONNX model.
 
-    Thread-safe: the only shared state is the onnxruntime session, whose ``run`` may be
-    called concurrently. FPS starts at the cloud's first point, so the same frame always
-    gives the same answer.
+    ``preprocess_params`` (what the predictor prepares the cloud with) are the manifest's,
+    except that with ``FastPath.lazy_normals`` the cloud's own normals are skipped and
+    fitted here at the network input only. Thread-safe: the only shared state is the
+    onnxruntime session, whose ``run`` may be called concurrently. FPS is
+    deterministic, so the same frame always gives the same answer.
     """
 
     name = POLICY_NAME
 
-    def __init__(self, bundle: ModelBundle) -> None:
+    def __init__(self, bundle: ModelBundle, fast_path: FastPath | None = None) -> None:
         self.bundle = bundle
+        self.fast_path = fast_path or FastPath()
         manifest = bundle.manifest
-        self.preprocess_params = PreprocessParams.from_dict(manifest.preprocess)
+        self.training_preprocess = PreprocessParams.from_dict(manifest.preprocess)
+        self.lazy_normals = (self.fast_path.lazy_normals
+                             and self.training_preprocess.normal_method == NORMALS_FULL_CLOUD)
+        self.preprocess_params = (
+            replace(self.training_preprocess, normal_method=NORMALS_DEFERRED)
+            if self.lazy_normals else self.training_preprocess
+        )
         self.num_points = manifest.num_points
         self.cup_radius_m = manifest.cup_radius_m
         self.positive_threshold = manifest.positive_threshold
         self.identity = ModelIdentity(manifest.name, manifest.version, manifest.sha256)
-        if self.preprocess_params.num_points != self.num_points:
+        if self.training_preprocess.num_points != self.num_points:
             logger.warning(
                 "model %s: manifest preprocess.num_points %d differs from the graph's %d; "
                 "the graph's count is used",
-                manifest.name, self.preprocess_params.num_points, self.num_points,
+                manifest.name, self.training_preprocess.num_points, self.num_points,
             )
+        if self.fast_path.bucket_fps and _fpsample is None:
+            logger.warning("fpsample is not installed: farthest point sampling uses the plain "
+                           "loop, several times slower on large clouds")
+
+    def _input_rows(self, cloud: Cloud) -> np.ndarray:
+        if self.fast_path.bucket_fps:
+            return fast_fps_order(cloud.points_cam_m, self.num_points)
+        return sample_network_input(cloud, self.num_points)
+
+    def _input_normals_cam(self, cloud: Cloud, rows: np.ndarray) -> np.ndarray:
+        """(len(rows), 3) float32 camera-frame normals at ``rows`` of ``cloud``."""
+        if not self.lazy_normals:
+            return cloud.normals_cam[rows]
+        unique_rows, inverse = np.unique(rows, return_inverse=True)
+        params = self.training_preprocess
+        normals, _ = plane_fit_normals(cloud.points_cam_m, cloud.points_cam_m[unique_rows],
+                                       params.normal_radius_m, params.normal_max_nn)
+        return normals[inverse.reshape(-1)]
 
     def candidates(self, cloud: Cloud, timings: dict[str, float] | None = None) -> PolicyCandidates:
         """Run the network on ``cloud`` (any size) and return its deduplicated picks.
 
         ``indices`` are unique rows of ``cloud``, best first, with ``scores`` in [0, 1];
-        ``num_points`` is how many distinct points reached the network.
+        ``normals_cam`` (K, 3) the normals the network was given there; ``num_points``
+        how many distinct points reached the network.
 
         ``timings``, when given, receives "sample" (FPS of the network input) and
-        "inference" (onnxruntime) in milliseconds.
+        "inference" (onnxruntime) in milliseconds, and the lazy normal fit is added to
+        "normals".
         """
         timings = timings if timings is not None else {}
         if len(cloud) == 0:
             empty = np.empty(0, dtype=np.int64)
             return PolicyCandidates(empty, np.empty(0, dtype=np.float32), 0)
         start = time.perf_counter()
-        input_rows = sample_network_input(cloud, self.num_points)
-        points_m = cloud.points_base_m[input_rows]
-        normals = cloud.normals_base[input_rows]
-        warnings: tuple[str, ...] = ()
-        if cloud.frame == "camera":
-            up, warning = camera_up(cloud.points_cam_m)
-            R_up_cam = rotation_taking(up, _BASE_UP).astype(np.float32)
-            points_m = cloud.points_cam_m[input_rows] @ R_up_cam.T
-            normals = cloud.normals_cam[input_rows] @ R_up_cam.T
-            warnings = (warning,)
+        input_rows = self._input_rows(cloud)
         timings["sample"] = (time.perf_counter() - start) * 1e3
 
         start = time.perf_counter()
+        normals_cam = self._input_normals_cam(cloud, input_rows)
+        timings["normals"] = timings.get("normals", 0.0) + (time.perf_counter() - start) * 1e3
+
+        start = time.perf_counter()
+        warnings: tuple[str, ...] = ()
+        if cloud.frame == "camera":
+            up, warning = camera_up(cloud.points_cam_m)
+            R_net_cam = rotation_taking(up, _BASE_UP).astype(np.float32)
+            warnings = (warning,)
+        else:
+            R_net_cam = cloud.T_base_cam[:3, :3].astype(np.float32)
+        points_m = (cloud.points_base_m[input_rows] if cloud.frame == "base"
+                    else cloud.points_cam_m[input_rows] @ R_net_cam.T)
+        normals = normals_cam @ R_net_cam.T
         output = self.bundle.session.run(points_m, normals)
         timings["inference"] = (time.perf_counter() - start) * 1e3
 
-        picked_rows = input_rows[output.sample_indices]
-        rows, scores = unique_best(picked_rows, np.clip(output.sample_scores, 0.0, 1.0))
-        return PolicyCandidates(rows, scores, min(len(cloud), self.num_points),
-                                warnings=warnings)
+        picked = np.asarray(output.sample_indices, dtype=np.int64)
+        rows, scores = unique_best(input_rows[picked], np.clip(output.sample_scores, 0.0, 1.0))
+        # Normal of each candidate: the one it was given to the network with.
+        first_position = {int(r): k for k, r in reversed(list(enumerate(input_rows.tolist())))}
+        candidate_normals = normals_cam[[first_position[int(r)] for r in rows]]
+        return PolicyCandidates(rows, scores, int(np.unique(input_rows).size),
+                                normals_cam=candidate_normals, warnings=warnings)

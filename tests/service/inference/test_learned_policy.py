@@ -10,7 +10,15 @@ from service.geometry.preprocess import preprocess
 from service.geometry.synthetic import box_and_cylinder_scene, look_at, render_depth
 from service.inference.manifest import load_bundle
 from service.policies.analytic import WARN_UP_FROM_PLANE
-from service.policies.learned import LearnedPolicy, camera_up, rotation_taking, unique_best
+from service.geometry.sampling import farthest_point_sampling
+from service.policies.learned import (
+    FastPath,
+    LearnedPolicy,
+    camera_up,
+    fast_fps_order,
+    rotation_taking,
+    unique_best,
+)
 
 SMALL_POINTS = 256
 #: A VGA camera 60 cm above the table, looking down at the test scene.
@@ -52,16 +60,49 @@ def test_candidates_are_unique_rows_of_the_cloud_best_first(policy, scene_cloud)
     assert np.all((result.indices >= 0) & (result.indices < len(scene_cloud)))
     assert np.all(np.diff(result.scores) <= 0)
     assert np.all((result.scores >= 0) & (result.scores <= 1))
-    assert set(timings) == {"sample", "inference"}
+    assert set(timings) == {"sample", "normals", "inference"}
+    np.testing.assert_allclose(np.linalg.norm(result.normals_cam, axis=1), 1.0, atol=1e-5)
 
 
-def test_candidates_match_running_the_network_directly(policy, scene_cloud):
-    from service.geometry.preprocess import sample_network_input
+def _depth_and_pose():
+    T_base_cam = look_at(np.array(EYE_M), np.zeros(3))
+    return render_depth(box_and_cylinder_scene(), INTRINSICS, T_base_cam), T_base_cam
 
-    rows = sample_network_input(scene_cloud, SMALL_POINTS)
-    out = policy.bundle.session.run(scene_cloud.points_base_m[rows], scene_cloud.normals_base[rows])
-    result = policy.candidates(scene_cloud)
-    assert set(result.indices.tolist()) == set(rows[out.sample_indices].tolist())
+
+def test_fast_path_gives_the_network_what_the_full_pipeline_would(policy):
+    """Lazy normals + bucket FPS against Open3D normals of every point, same FPS order."""
+    depth_m, T_base_cam = _depth_and_pose()
+    full = preprocess(depth_m, INTRINSICS, T_base_cam, policy.training_preprocess)
+    fast = preprocess(depth_m, INTRINSICS, T_base_cam, policy.preprocess_params)
+    assert policy.preprocess_params.normal_method == "view"
+    np.testing.assert_array_equal(full.points_cam_m, fast.points_cam_m)
+    rows = fast_fps_order(full.points_cam_m, SMALL_POINTS)
+    out = policy.bundle.session.run(full.points_base_m[rows], full.normals_base[rows])
+    want_rows, want_scores = unique_best(rows[out.sample_indices], out.sample_scores)
+    got = policy.candidates(fast)
+    np.testing.assert_array_equal(np.sort(got.indices), np.sort(want_rows))
+    np.testing.assert_allclose(np.sort(got.scores), np.sort(want_scores), atol=1e-4)
+    angles = np.degrees(np.arccos(np.clip(
+        np.sum(got.normals_cam * full.normals_cam[got.indices], axis=1), -1.0, 1.0)))
+    assert angles.max() < 0.5
+
+
+def test_bucket_fps_is_an_exact_farthest_point_order():
+    rng = np.random.default_rng(4)
+    points = (rng.uniform(size=(5000, 3)) * [0.6, 0.45, 0.1]).astype(np.float32)
+    order = fast_fps_order(points, 300)
+    assert np.unique(order).size == 300
+    np.testing.assert_array_equal(order, farthest_point_sampling(points, 300, int(order[0])))
+
+
+def test_plain_pipeline_still_serves(bundle_dir, scene_cloud):
+    plain = LearnedPolicy(load_bundle(bundle_dir), FastPath(lazy_normals=False, bucket_fps=False))
+    assert plain.preprocess_params == plain.training_preprocess
+    depth_m, T_base_cam = _depth_and_pose()
+    cloud = preprocess(depth_m, INTRINSICS, T_base_cam, plain.preprocess_params)
+    result = plain.candidates(cloud)
+    assert result.indices.size > 0
+    np.testing.assert_allclose(result.normals_cam, cloud.normals_cam[result.indices])
 
 
 def test_same_frame_gives_the_same_candidates(policy, scene_cloud):
