@@ -90,3 +90,54 @@ def plane_fit_normals(
         to_view = np.asarray(viewpoint_m) - query[few]
         normals[few] = to_view / np.maximum(np.linalg.norm(to_view, axis=1, keepdims=True), 1e-12)
     return orient_toward(normals, query, viewpoint_m).astype(np.float32), counts.astype(np.int64)
+
+
+def depth_image_normals(
+    depth_m: np.ndarray,
+    rays: np.ndarray,
+    pixels_uv: np.ndarray,
+    step_px: int,
+    max_jump_m: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Normals at given pixels from central differences on the depth image.
+
+    For pixel (u, v) the normal is (P(u+s, v) - P(u-s, v)) x (P(u, v+s) - P(u, v-s)),
+    s = ``step_px``, P the back-projected reading; oriented toward the camera. Cheap
+    (four reads per pixel), noisier than a neighbourhood PCA. A normal is invalid where
+    a neighbour has no reading or its depth jumps by more than ``max_jump_m`` from the
+    centre: that marks depth discontinuities, where one object ends and another begins.
+
+    Args:
+        depth_m: (H, W) depth, metres, NaN where no reading.
+        rays: (H, W, 3) ``pixel_rays`` of the camera.
+        pixels_uv: (N, 2) pixel coordinates (integers as floats).
+
+    Returns:
+        (normals (N, 3) float32 unit, camera frame; valid (N,) bool).
+    """
+    height, width = depth_m.shape
+    u = np.rint(pixels_uv[:, 0]).astype(np.int64)
+    v = np.rint(pixels_uv[:, 1]).astype(np.int64)
+    s = step_px
+
+    def point(du: int, dv: int) -> tuple[np.ndarray, np.ndarray]:
+        uu = np.clip(u + du, 0, width - 1)
+        vv = np.clip(v + dv, 0, height - 1)
+        z = depth_m[vv, uu]
+        return rays[vv, uu] * z[:, None], z
+
+    centre_z = depth_m[v, u]
+    (px, zx), (mx, zmx) = point(s, 0), point(-s, 0)
+    (py, zy), (my, zmy) = point(0, s), point(0, -s)
+    normals = np.cross(px - mx, py - my)
+    with np.errstate(invalid="ignore"):
+        valid = np.all(np.isfinite(normals), axis=1)
+        for z in (zx, zmx, zy, zmy):
+            valid &= np.abs(z - centre_z) <= max_jump_m
+    norm = np.linalg.norm(normals, axis=1, keepdims=True)
+    valid &= norm[:, 0] > 0
+    normals = np.where(valid[:, None], normals / np.where(norm > 0, norm, 1.0), 0.0)
+    centre = rays[v, u] * centre_z[:, None]
+    flip = np.einsum("ij,ij->i", normals, centre) > 0
+    normals[flip] *= -1
+    return normals.astype(np.float32), valid

@@ -6,24 +6,27 @@ For one cloud:
 1. "Up". With ``camera_to_base`` known, up is the base +z. Without it (identity: the
    answer is in the camera frame) up is the normal of the dominant plane (RANSAC,
    oriented toward the camera), else the camera's -y; both say so in a warning.
-2. Support. The dominant plane, when roughly horizontal (within
-   ``support_max_tilt_deg`` of up), is the table or bin floor the objects stand on:
+2. Support. The dominant plane of the whole frame (a strided sample of every reading,
+   not only the ROI), when roughly horizontal (within ``support_max_tilt_deg`` of up)
+   and with almost nothing below it, is the table or bin floor the objects stand on:
    its points, and anything below it, are not candidates (a suction cup seals a table
-   perfectly, which is not a pick).
+   perfectly, which is not a pick). If that leaves nothing, the plane is itself the
+   object (a large box top filling the ROI) and stays graspable.
 3. Candidates: ``num_candidates`` points of the rest by farthest point sampling, so
    they spread over every object.
 4. Approach = -normal, the normal being a plane fit to the full-resolution readings
    within the cup radius of the contact: the surface the cup lip actually meets.
-5. Centre of mass (for the wrench): with the support removed, the cloud falls apart
-   into connected segments (points closer than ``segment_link_voxels`` voxels are
-   linked), roughly one per object or pile of touching objects. The centre of mass of
-   a contact is taken over its own segment's points within ``com_radius_m``: across
-   gravity, the middle of their extent (a box seen obliquely shows a side face, and a
-   plain centroid would lean toward it); along gravity, their mean height. Cheap (one
-   KD-tree pair query and one ball query per candidate), robust to holes, and it puts
-   the lever arm where the wrench term should punish it: at contacts far from an
-   object's middle. The radius cap keeps a large pile of touching objects from having
-   one far-away centre that would fail every contact on it.
+5. Centre of mass (for the wrench): the cloud is cut into smooth-surface segments
+   (points closer than ``segment_link_voxels`` voxels whose depth-image normals differ
+   by less than ``segment_max_normal_angle_deg``; depth discontinuities and creases
+   separate objects from each other and from what they lean on). The centre of mass
+   of a contact is taken over its own segment's points within ``com_radius_m``:
+   across gravity, the middle of their extent (a box seen obliquely shows a side
+   face, and a plain centroid would lean toward it); along gravity, their mean
+   height. Cheap (one KD-tree pair query, one ball query per candidate), robust to
+   holes, and it puts the lever arm where the wrench term should punish it: at
+   contacts far from the middle of a face. The radius cap keeps a large smooth
+   surface from having one far-away centre that would fail every contact on it.
 6. Scores: seal on the full-resolution depth (``DepthSurface``), wrench with gravity
    = -up, collision of the cup body with the (voxelised) cloud; quality = seal *
    wrench * (1 - collision). Candidates with zero quality are dropped.
@@ -44,6 +47,7 @@ from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 from service.geometry.camera import backproject
+from service.geometry.normals import depth_image_normals
 from service.geometry.plane import Plane, dominant_plane
 from service.geometry.preprocess import Cloud, PreprocessParams
 from service.geometry.sampling import farthest_point_sampling
@@ -61,6 +65,8 @@ logger = logging.getLogger(__name__)
 
 POLICY_NAME = "analytic"
 POLICY_VERSION = "1.0.0"
+#: Floor of the segment link length when the cloud is not voxelised, metres.
+MIN_LINK_VOXEL_M = 0.005
 #: Fixed seed of the support-plane RANSAC: the same frame always gives the same answer.
 RANSAC_SEED = 0
 
@@ -95,8 +101,14 @@ class AnalyticParams:
     num_candidates: int = 256
     cup_radius_m: float = DEFAULT_CUP_RADIUS_M
     com_radius_m: float = 0.08
-    #: Cloud points closer than this many voxels belong to the same segment.
+    #: Cloud points closer than this many voxels, with normals within the angle, are
+    #: linked into one smooth-surface segment.
     segment_link_voxels: float = 1.8
+    segment_max_normal_angle_deg: float = 25.0
+    #: Pixel step of the depth-image normals used for segmentation, and the depth jump
+    #: (metres) between neighbours that marks a discontinuity.
+    normal_step_px: int = 3
+    discontinuity_m: float = 0.01
     support_distance_m: float = 0.006
     support_max_tilt_deg: float = 30.0
     support_min_fraction: float = 0.1
@@ -147,14 +159,28 @@ def footprint_normals(
     return normals
 
 
-def segment_labels(points_m: np.ndarray, eligible: np.ndarray, link_m: float) -> np.ndarray:
-    """(N,) int64 label of the connected surface segment of each eligible point (points
-    closer than ``link_m`` are connected); -1 for points that are not eligible."""
+def segment_labels(
+    points_m: np.ndarray,
+    normals: np.ndarray,
+    eligible: np.ndarray,
+    link_m: float,
+    max_normal_angle_deg: float,
+) -> np.ndarray:
+    """(N,) int64 smooth-surface segment of each eligible point, -1 for the others.
+
+    Two points are linked when closer than ``link_m`` and their normals differ by less
+    than ``max_normal_angle_deg``; segments are the connected components. Creases and
+    depth discontinuities (where the normals are invalid, so the points not eligible)
+    separate objects from each other and from the walls they lean on.
+    """
     labels = np.full(len(points_m), -1, dtype=np.int64)
     rows = np.flatnonzero(eligible)
     if len(rows) == 0:
         return labels
     pairs = cKDTree(points_m[rows]).query_pairs(link_m, output_type="ndarray")
+    n = normals[rows]
+    cos = np.einsum("ij,ij->i", n[pairs[:, 0]], n[pairs[:, 1]])
+    pairs = pairs[cos >= math.cos(math.radians(max_normal_angle_deg))]
     graph = coo_matrix(
         (np.ones(len(pairs), dtype=np.int8), (pairs[:, 0], pairs[:, 1])),
         shape=(len(rows), len(rows)),
@@ -299,15 +325,28 @@ class AnalyticPolicy:
             return PolicyCandidates(empty.indices, empty.scores, len(cloud),
                                     warnings=(*warnings, WARN_NO_CANDIDATES))
 
+        surface = DepthSurface(cloud.depth_m, cloud.intrinsics, cloud.valid_mask)
+        obstacles = SurfaceIndex(cloud.points_cam_m)
+        voxel = max(self.preprocess_params.voxel_size_m, MIN_LINK_VOXEL_M)
+        point_normals, normal_ok = depth_image_normals(
+            surface.depth_m, surface.rays, cloud.pixels_uv,
+            p.normal_step_px, p.discontinuity_m,
+        )
+        labels = segment_labels(
+            obstacles.points_m, point_normals, eligible & normal_ok,
+            p.segment_link_voxels * voxel, p.segment_max_normal_angle_deg,
+        )
+        eligible &= labels >= 0
+        pool = np.flatnonzero(eligible)
+        if len(pool) == 0:
+            timings["inference"] = (time.perf_counter() - start) * 1e3
+            return PolicyCandidates(empty.indices, empty.scores, len(cloud),
+                                    warnings=(*warnings, WARN_NO_CANDIDATES))
+
         n = min(p.num_candidates, len(pool))
         picks = pool[farthest_point_sampling(cloud.points_cam_m[pool], n)]
         contacts = cloud.points_cam_m[picks].astype(np.float64)
-
-        surface = DepthSurface(cloud.depth_m, cloud.intrinsics, cloud.valid_mask)
         normals = footprint_normals(surface, contacts, cup_radius_m)
-        obstacles = SurfaceIndex(cloud.points_cam_m)
-        link = p.segment_link_voxels * max(self.preprocess_params.voxel_size_m, 1e-3)
-        labels = segment_labels(obstacles.points_m, eligible, link)
         com = centres_of_mass(obstacles, labels, picks, p.com_radius_m, up)
         scores = score_suction(
             surface, contacts, -normals, com, -up, cup_radius_m,

@@ -10,7 +10,7 @@ import pytest
 from service.errors import InvalidFieldError
 from service.geometry.camera import CameraIntrinsics
 from service.geometry.preprocess import Cloud, PreprocessParams
-from service.geometry.synthetic import box_and_cylinder_scene, look_at, render_depth
+from service.geometry.synthetic import Box, Scene, box_and_cylinder_scene, look_at, render_depth
 from service.geometry.transform import invert_rigid, transform_directions, transform_points
 from service.policies import PolicyCandidates
 from service.policies.analytic import WARN_UP_FROM_PLANE, AnalyticPolicy
@@ -21,6 +21,9 @@ from service.types import ExcludeSphere, ModelIdentity, PredictParams
 INTR = CameraIntrinsics(fx=310.0, fy=310.0, cx=159.5, cy=119.5, width=320, height=240)
 T_BASE_CAM = look_at([0.05, -0.35, 0.65], [0.02, 0.02, 0.0])
 DEPTH = render_depth(box_and_cylinder_scene(), INTR, T_BASE_CAM)
+BOX_ONLY = render_depth(
+    Scene(boxes=(Box(center_m=(0.0, 0.0, 0.05), size_m=(0.20, 0.15, 0.10)),)), INTR, T_BASE_CAM
+)
 BOX_TOP_Z = 0.10
 STAGES = {"backproject", "preprocess", "normals", "inference", "postprocess", "total"}
 
@@ -37,13 +40,13 @@ def on_box_top(p: np.ndarray, tol: float = 0.005) -> bool:
 def test_top_grasp_is_on_the_box_top_near_its_centre_approaching_down(
     predictor: Predictor,
 ) -> None:
-    out = predictor.predict(DEPTH, INTR, T_BASE_CAM, PredictParams(top_k=5))
+    out = predictor.predict(BOX_ONLY, INTR, T_BASE_CAM, PredictParams(top_k=5))
     assert out.frame == "base" and out.policy == "analytic"
     assert set(out.timings_ms) >= STAGES
     assert out.model.name == "analytic" and len(out.model.sha256) == 64
     top = out.grasps[0]
     assert on_box_top(top.position_m)
-    assert np.linalg.norm(top.position_m[:2]) < 0.04
+    assert np.linalg.norm(top.position_m[:2]) < 0.03
     assert np.degrees(np.arccos(-top.approach[2])) < 5.0
     scores = [g.score for g in out.grasps]
     assert scores == sorted(scores, reverse=True) and 0 < scores[-1] <= scores[0] <= 1
@@ -67,7 +70,7 @@ def test_grasp_fields_are_consistent(predictor: Predictor) -> None:
 def test_identity_extrinsics_answer_in_the_camera_frame_with_a_gravity_warning(
     predictor: Predictor,
 ) -> None:
-    out = predictor.predict(DEPTH, INTR, np.eye(4), PredictParams(top_k=3))
+    out = predictor.predict(BOX_ONLY, INTR, np.eye(4), PredictParams(top_k=3))
     assert out.frame == "camera"
     assert WARN_UP_FROM_PLANE in out.warnings
     top_base = transform_points(T_BASE_CAM, out.grasps[0].position_m[None])[0]

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from service.geometry.normals import estimate_normals, plane_fit_normals
+from service.geometry.normals import depth_image_normals, estimate_normals, plane_fit_normals
 
 
 def tilted_plane(normal: np.ndarray, centre: np.ndarray, n: int = 30, spacing: float = 0.003):
@@ -49,3 +49,15 @@ def test_plane_fit_without_neighbours_falls_back_to_the_view_direction() -> None
     normals, counts = plane_fit_normals(points, np.array([[0.5, 0.0, 1.0]]), 0.01, 10)
     assert counts[0] == 0
     np.testing.assert_allclose(normals[0], -np.array([0.5, 0, 1]) / np.sqrt(1.25), rtol=1e-5)
+
+
+def test_depth_image_normals_face_the_camera_and_fail_at_depth_jumps() -> None:
+    from service.geometry.camera import CameraIntrinsics, pixel_rays
+
+    intr = CameraIntrinsics(fx=300.0, fy=300.0, cx=79.5, cy=59.5, width=160, height=120)
+    depth = np.full((120, 160), 0.5, np.float32)
+    depth[:, 100:] = 0.6  # a step: another surface 10 cm behind
+    pixels = np.array([[40.0, 60.0], [130.0, 60.0], [99.0, 60.0], [101.0, 60.0]])
+    normals, valid = depth_image_normals(depth, pixel_rays(intr), pixels, 3, 0.01)
+    assert valid.tolist() == [True, True, False, False]
+    np.testing.assert_allclose(normals[:2], [[0, 0, -1], [0, 0, -1]], atol=1e-6)
