@@ -52,7 +52,7 @@ def load_depth(path: Path) -> np.ndarray:
 @pytest.fixture(scope="module")
 def suction_demo() -> tuple[np.ndarray, np.ndarray, CameraIntrinsics]:
     if not SUCTION_DEMO.is_dir():
-        pytest.skip(f"real frames not found at {SUCTION_DEMO} (needs ../shared/data beside the repo)")
+        pytest.skip(f"real frames not found at {SUCTION_DEMO} (needs ../shared beside the repo)")
     depth = load_depth(SUCTION_DEMO / "test-image.depth.png")
     background = load_depth(SUCTION_DEMO / "test-background.depth.png")
     K = np.loadtxt(SUCTION_DEMO / "test-camera-intrinsics.txt")
