@@ -74,24 +74,6 @@ HTTP_UNAVAILABLE = 503
 HTTP_SERVER_ERROR = 500
 HTTP_CLIENT_ERROR = 400
 
-# Started in a child interpreter by ``local_server``: the app on an inherited, already
-# bound loopback socket (no port race), configured from SUCTION_GRASP_* variables.
-_LAUNCHER = """
-import sys
-import uvicorn
-from service.api.app import create_app
-from service.settings import Settings
-
-settings = Settings()
-uvicorn.run(
-    create_app(settings),
-    fd=int(sys.argv[1]),
-    log_level=sys.argv[2],
-    timeout_graceful_shutdown=settings.graceful_shutdown_s,
-)
-"""
-
-
 # --------------------------------------------------------------------------- request
 
 
@@ -369,17 +351,24 @@ def wait_ready(url: str, process: subprocess.Popen[bytes] | None = None,
     raise TimeoutError(f"{url}{READY_PATH} not ready after {timeout_s:.0f} s: {last}")
 
 
+def _free_loopback_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as probe:
+        probe.bind((LOOPBACK, 0))
+        return int(probe.getsockname()[1])
+
+
 @contextlib.contextmanager
 def local_server(
-    settings: Mapping[str, str] | None = None, *, log_level: str = "warning",
+    settings: Mapping[str, str] | None = None, *,
     ready_timeout_s: float = SERVER_READY_TIMEOUT_S,
 ) -> Iterator[LocalServer]:
-    """A uvicorn server of this checkout on 127.0.0.1, in a child process.
+    """This checkout's server, ``python -m service.cli serve``, on 127.0.0.1.
 
-    ``settings`` are SUCTION_GRASP_* variables (with or without the prefix) on top of
-    the environment's. The socket is bound here and inherited, so the port is known
-    before the child starts and nothing else can take it. On exit the server gets
-    SIGTERM (uvicorn drains in-flight requests) and is killed only if it hangs.
+    The production entry point (its uvicorn configuration, JSON logs, graceful
+    shutdown), in a child process. ``settings`` are SUCTION_GRASP_* variables (with or
+    without the prefix) on top of the environment's; host and port are chosen here.
+    On exit the server gets SIGTERM (uvicorn drains in-flight requests) and is killed
+    only if it hangs.
     """
     env = dict(os.environ)
     for name, value in (settings or {}).items():
@@ -389,20 +378,14 @@ def local_server(
     # A file, not a pipe, for the server's output: nobody reads it while the load runs,
     # and a full pipe would block the server's logging, and so the server.
     with tempfile.TemporaryFile() as log:
-        listener = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
-        try:
-            listener.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-            listener.bind((LOOPBACK, 0))
-            listener.listen(socket.SOMAXCONN)
-            port = listener.getsockname()[1]
-            fd = listener.fileno()
-            os.set_inheritable(fd, True)
-            process = subprocess.Popen(
-                [sys.executable, "-c", _LAUNCHER, str(fd), log_level],
-                pass_fds=(fd,), env=env, cwd=REPO_ROOT, stdout=log, stderr=subprocess.STDOUT,
-            )
-        finally:
-            listener.close()  # the child holds its own copy
+        # The port is free now; should another process take it before the server binds,
+        # the server exits and wait_ready says so.
+        port = _free_loopback_port()
+        process = subprocess.Popen(
+            [sys.executable, "-m", "service.cli", "serve", "--host", LOOPBACK,
+             "--port", str(port)],
+            env=env, cwd=REPO_ROOT, stdout=log, stderr=subprocess.STDOUT,
+        )
         server = LocalServer(url=f"http://{LOOPBACK}:{port}", process=process, log=log)
         try:
             wait_ready(server.url, process, ready_timeout_s, log)

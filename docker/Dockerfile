@@ -89,5 +89,7 @@ HEALTHCHECK --interval=15s --timeout=5s --start-period=60s --retries=3 \
 
 # uvicorn finishes in-flight requests on SIGTERM before it exits.
 STOPSIGNAL SIGTERM
-ENTRYPOINT ["suction-grasp"]
+# The service's own command line (`suction-grasp serve` without the client CLI around
+# it, whose training plugins are not in this image). Settings: SUCTION_GRASP_* variables.
+ENTRYPOINT ["python", "-m", "service.cli"]
 CMD ["serve", "--host", "0.0.0.0", "--port", "8000"]

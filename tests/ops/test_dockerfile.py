@@ -7,6 +7,7 @@ health check, the shared libraries Open3D links against, and the build context.
 
 from __future__ import annotations
 
+import argparse
 import fnmatch
 import mmap
 import re
@@ -14,7 +15,6 @@ import shutil
 import struct
 import subprocess
 import sys
-import tomllib
 from pathlib import Path
 
 import pytest
@@ -57,11 +57,6 @@ BASE_IMAGE_SONAMES = {
 @pytest.fixture(scope="module")
 def stages(repo_root, dockerfile_tools):
     return dockerfile_tools.load(repo_root / DOCKERFILE)
-
-
-@pytest.fixture(scope="module")
-def pyproject(repo_root) -> dict:
-    return tomllib.loads((repo_root / "pyproject.toml").read_text(encoding="utf-8"))
 
 
 def _hadolint() -> str:
@@ -215,17 +210,29 @@ def test_runtime_runs_as_a_numeric_non_root_user(stages):
     assert uid.isdigit() and int(uid) != 0
 
 
-def test_entrypoint_is_the_package_console_script_serving_on_all_interfaces(stages, pyproject):
+def test_entrypoint_runs_the_service_cli_with_a_valid_command(stages):
     runtime = stages[-1]
     entrypoint = runtime.of("ENTRYPOINT")[-1].exec_form()
     command = runtime.of("CMD")[-1].exec_form()
-    assert entrypoint == ["suction-grasp"]
-    assert "suction-grasp" in pyproject["project"]["scripts"]
-    assert command[0] == "serve"
-    assert command[command.index("--host") + 1] == "0.0.0.0"
-    port = command[command.index("--port") + 1]
+    assert entrypoint == ["python", "-m", "service.cli"]
+    cli = pytest.importorskip("service.cli", reason="service extra not installed")
+    # The image's command line, parsed by the real parser of `python -m service.cli`.
+    parser = argparse.ArgumentParser(prog="suction-grasp")
+    cli.register(parser.add_subparsers(dest="command", required=True))
+    args = parser.parse_args(command)
+    assert args.func is cli.run_serve
+    assert args.host == "0.0.0.0"
     exposed = {word.split("/")[0] for e in runtime.of("EXPOSE") for word in e.arguments.split()}
-    assert port in exposed
+    assert str(args.port) in exposed
+
+
+def test_service_cli_runs_as_a_module(repo_root):
+    result = subprocess.run(
+        [sys.executable, "-m", "service.cli", "serve", "--help"], cwd=repo_root,
+        capture_output=True, text=True, timeout=HADOLINT_TIMEOUT_S,
+    )
+    assert result.returncode == 0, result.stderr
+    assert "--host" in result.stdout and "--port" in result.stdout
 
 
 def test_healthcheck_probes_healthz_on_the_served_port(stages, asgi_statuses):
