@@ -73,6 +73,23 @@ class InferenceLimiter:
         """Callers waiting for a slot now."""
         return self._waiting
 
+    def check_admission(self) -> None:
+        """Refuse at once (503 ``overloaded``) when a new request could only be turned
+        away later: every slot busy and the queue full. Called before a request body is
+        read, so a saturated server does not buffer uploads it will refuse anyway."""
+        with self._cond:
+            if self._running >= self.max_inflight and self._waiting >= self.max_queue:
+                raise self._overloaded()
+
+    def _overloaded(self) -> ServiceUnavailableError:
+        self._on_reject(CODE_OVERLOADED)
+        return ServiceUnavailableError(
+            f"the server is saturated ({self._running} inferences running, "
+            f"{self._waiting} queued); retry later",
+            retry_after_s=self._retry_after_s,
+            code=CODE_OVERLOADED,
+        )
+
     def run(self, job: Callable[[], T], deadline: float) -> T:
         """Run ``job`` in a slot and return its result, or raise by ``deadline``.
 
@@ -102,13 +119,7 @@ class InferenceLimiter:
                 self._take_slot()
                 return
             if self._waiting >= self.max_queue:
-                self._on_reject(CODE_OVERLOADED)
-                raise ServiceUnavailableError(
-                    f"the server is saturated ({self._running} inferences running, "
-                    f"{self._waiting} queued); retry later",
-                    retry_after_s=self._retry_after_s,
-                    code=CODE_OVERLOADED,
-                )
+                raise self._overloaded()
             self._waiting += 1
             self._on_change(self._running, self._waiting)
             try:

@@ -93,7 +93,13 @@ def _validation_error(exc: ValidationError, *, whole: str) -> RequestValidationE
 
 
 async def read_predict_input(request: Request) -> PredictInput:
-    """Parse the body of a predict request of either content type (FastAPI dependency)."""
+    """Parse the body of a predict request of either content type (FastAPI dependency).
+
+    A saturated server refuses (503) before reading the body.
+    """
+    limiter = getattr(request.app.state, "limiter", None)
+    if limiter is not None:
+        limiter.check_admission()
     media_type = media_type_of(request)
     if media_type == JSON_MEDIA_TYPE or media_type.endswith("+json"):
         return await _read_json(request)

@@ -123,8 +123,12 @@ def test_full_limiter_answers_503_overloaded_with_retry_after(h) -> None:
             error = h.assert_error(refused, 503, "overloaded")
             assert refused.headers["Retry-After"] == "3"
             assert "1 inferences running, 1 queued" in error["message"]
+            # Refused before the body is read: an unparsable body gets 503, not 422.
+            h.assert_error(client.post("/v1/predict", content=b"{",
+                                       headers={"Content-Type": "application/json"}),
+                           503, "overloaded")
             metrics = client.get("/metrics").text
-            assert 'suction_grasp_rejected_requests_total{reason="overloaded"} 1.0' in metrics
+            assert 'suction_grasp_rejected_requests_total{reason="overloaded"} 2.0' in metrics
             assert "suction_grasp_inferences_queued 1.0" in metrics
             assert "suction_grasp_inferences_in_flight 1.0" in metrics
         finally:
