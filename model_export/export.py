@@ -114,6 +114,7 @@ class ExportInputs:
     name: str = DEFAULT_MODEL_NAME
     version: str | None = None
     metrics: dict[str, float] = field(default_factory=dict)
+    baseline_metrics: dict[str, float] = field(default_factory=dict)
     dataset_card_sha256: str | None = None
     dataset_description: str = "synthetic parity clouds only (no dataset given)"
     training: dict[str, Any] = field(default_factory=dict)
@@ -384,6 +385,7 @@ def build_manifest(graph: ExportedGraph, parity: ParityReport, info: ExportInput
         training_config_sha256=canonical_json_sha256(info.training_config),
         dataset_card_sha256=info.dataset_card_sha256,
         metrics=info.metrics,
+        baseline_metrics=info.baseline_metrics,
         opset=graph.opset,
         onnxruntime_version=ort.__version__,
         torch_version=torch.__version__,
@@ -436,8 +438,10 @@ def render_model_card(manifest: Manifest, dataset_description: str) -> str:
         lines.append("- no training facts were recorded in the checkpoint")
     lines += ["", "## Held-out metrics", ""]
     if manifest.metrics:
-        lines += ["| metric | value |", "|---|---|"]
-        lines += [f"| {key} | {_fmt(value)} |" for key, value in sorted(manifest.metrics.items())]
+        baseline = manifest.baseline_metrics
+        lines += ["| metric | this model | analytic policy |", "|---|---|---|"]
+        lines += [f"| {key} | {_fmt(value)} | {_fmt(baseline[key]) if key in baseline else '-'} |"
+                  for key, value in sorted(manifest.metrics.items())]
     else:
         lines.append("No evaluation was run before export; this model has no measured metrics.")
     lines += [
@@ -511,6 +515,29 @@ def export_model(model: torch.nn.Module, out_dir: str | Path, info: ExportInputs
         parity.max_abs_point_score_diff, parity.scenes, source, graph.optimized,
     )
     return manifest
+
+
+#: Name of the analytic policy's row in an evaluation JSON.
+ANALYTIC_ROW = "analytic"
+
+
+def evaluation_metrics(evaluation: dict[str, Any], model_name: str
+                       ) -> tuple[dict[str, float], dict[str, float]]:
+    """``(this model's metrics, the analytic policy's)`` from ``model_export.evaluate``'s JSON.
+
+    Its ``rows`` map a row name (the run's name, the analytic baseline, ...) to metrics;
+    keys come back as ``<split>.<metric>``. A JSON without rows is flattened whole.
+    """
+    rows = evaluation.get("rows")
+    split = str(evaluation.get("split", "eval"))
+    if not isinstance(rows, dict) or not rows:
+        return numeric_metrics(evaluation), {}
+    mine = rows.get(model_name)
+    if not isinstance(mine, dict):
+        mine = next((row for name, row in rows.items() if name != ANALYTIC_ROW
+                     and isinstance(row, dict)), {})
+    baseline = rows.get(ANALYTIC_ROW) if isinstance(rows.get(ANALYTIC_ROW), dict) else {}
+    return numeric_metrics(mine, f"{split}."), numeric_metrics(baseline, f"{split}.")
 
 
 def numeric_metrics(evaluation: Any, prefix: str = "") -> dict[str, float]:
@@ -588,8 +615,7 @@ def load_checkpoint_network(checkpoint_path: Path) -> tuple[torch.nn.Module, Any
 
 def _training_facts(checkpoint: dict[str, Any]) -> dict[str, Any]:
     facts: dict[str, Any] = {}
-    for key in ("step", "steps", "epoch", "epochs", "wall_time_s", "train_time_s", "elapsed_s",
-                "best_val_loss", "val_loss", "scenes_seen", "created"):
+    for key in ("step", "wall_time_s", "scenes_seen", "best_value"):
         value = checkpoint.get(key)
         if isinstance(value, int | float | str) and not isinstance(value, bool):
             facts[key] = value
@@ -685,22 +711,25 @@ def export_checkpoint(
     evaluation_file = Path(evaluation_path) if evaluation_path else _first_existing(
         checkpoint_path.parent, EVALUATION_FILES)
     metrics: dict[str, float] = {}
+    baseline: dict[str, float] = {}
     if evaluation_file is not None:
-        metrics = numeric_metrics(json.loads(evaluation_file.read_text(encoding="utf-8")))
+        metrics, baseline = evaluation_metrics(
+            json.loads(evaluation_file.read_text(encoding="utf-8")), cfg.name)
     elif isinstance(checkpoint.get("metrics"), dict):
-        metrics = numeric_metrics(checkpoint["metrics"])
+        metrics = numeric_metrics(checkpoint["metrics"], "val.")
+    label_threshold = (card or {}).get("positive_threshold", checkpoint.get("quality_threshold"))
 
     info = ExportInputs(
         num_points=num_points,
         preprocess=preprocess,
         cup_radius_m=float(recorded("cup_radius_m") or DEFAULT_CUP_RADIUS_M),
         positive_threshold=float(cfg.classifier.decision_threshold),
-        label_quality_threshold=(float(card["positive_threshold"])
-                                 if card and "positive_threshold" in card else None),
+        label_quality_threshold=float(label_threshold) if label_threshold is not None else None,
         training_config=cfg.to_dict(),
         name=name,
         version=version,
         metrics=metrics,
+        baseline_metrics=baseline,
         dataset_card_sha256=card_sha,
         dataset_description=_describe_dataset(card, root, split),
         training={**_training_facts(checkpoint), "checkpoint": checkpoint_path.name},

@@ -115,6 +115,10 @@ class Manifest(_Strict):
     training_config_sha256: str
     dataset_card_sha256: str | None = None
     metrics: dict[str, float] = Field(default_factory=dict)
+    baseline_metrics: dict[str, float] = Field(
+        default_factory=dict,
+        description="The analytic policy's metrics on the same evaluation split, for comparison.",
+    )
     opset: int
     onnxruntime_version: str
     torch_version: str

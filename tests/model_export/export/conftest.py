@@ -57,6 +57,12 @@ def small_checkpoint(tmp_path_factory):
     path = run_dir / "checkpoint.pt"
     torch.save({"config": cfg.to_dict(), "model": {f"net.{k}": v for k, v in
                                                     net.state_dict().items()},
-                "step": nets.TRAIN_STEPS, "wall_time_s": 1.5}, path)
-    (run_dir / "evaluation.json").write_text(json.dumps({"test": {"f1": 0.42, "top1_cm": 2.5}}))
+                "step": nets.TRAIN_STEPS, "wall_time_s": 1.5, "quality_threshold": 0.5,
+                "cup_radius_m": 0.012}, path)
+    # The layout model_export.evaluate writes beside a checkpoint (plus a baseline row).
+    (run_dir / "evaluation.json").write_text(json.dumps({
+        "split": "test", "checkpoint": path.name,
+        "rows": {cfg.name: {"f1": 0.42, "top1_cm": 2.5},
+                 "analytic": {"f1": 0.30, "top1_cm": 3.1}},
+    }))
     return path

@@ -1,0 +1,289 @@
+"""Latency of the learned policy: per-stage breakdown, points versus time, analytic beside it.
+
+    .venv/bin/python benchmarks/bench_learned.py                      # bundled model
+    .venv/bin/python benchmarks/bench_learned.py --model DIR --frames 6 --repeats 5
+    .venv/bin/python benchmarks/bench_learned.py --points 512,1024,2048,4096 --json out.json
+
+Frames are 640 x 480 renderings of table-top scenes (``service.geometry.synthetic``)
+with sensor noise and dropouts, encoded as 16-bit PNG as a client sends them. Three
+measurements on the same frames:
+
+1. Stages: ``Predictor.predict`` of the learned model (and of the analytic policy),
+   with the PNG decode timed before it; medians and p99 of every stage.
+2. Server: ``POST /v1/predict`` through the real app in-process (``TestClient``: body
+   parsing, base64 + PNG decode, predict, response JSON; no socket), p50 and p99.
+3. Points versus time: the network exported at several input sizes (weights untrained:
+   timing only; the graph and its cost do not depend on the weights), whole predict
+   and its stages at each size.
+
+Needs torch only for part 3 and when no bundled model exists (it then exports an
+untrained network and says so).
+"""
+
+from __future__ import annotations
+
+import argparse
+import base64
+import contextlib
+import io
+import json
+import os
+import sys
+import tempfile
+import time
+import warnings
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+import numpy as np
+
+REPO_ROOT = Path(__file__).resolve().parent.parent
+if str(REPO_ROOT) not in sys.path:  # run as a script from a checkout
+    sys.path.insert(0, str(REPO_ROOT))
+
+from service.codecs.depth import decode_png_depth  # noqa: E402
+from service.geometry.camera import CameraIntrinsics  # noqa: E402
+from service.geometry.synthetic import (  # noqa: E402
+    Box,
+    Cylinder,
+    Scene,
+    box_and_cylinder_scene,
+    look_at,
+    render_depth,
+)
+from service.inference.manifest import load_bundle  # noqa: E402
+from service.inference.session import SessionConfig  # noqa: E402
+from service.policies.learned import LearnedPolicy  # noqa: E402
+from service.predictor import Predictor  # noqa: E402
+from service.types import PredictParams  # noqa: E402
+
+DEFAULT_MODEL_DIR = REPO_ROOT / "service" / "models" / "default"
+WIDTH, HEIGHT = 640, 480
+INTRINSICS = CameraIntrinsics(fx=615.0, fy=615.0, cx=319.5, cy=239.5, width=WIDTH, height=HEIGHT)
+#: Camera positions (base frame, metres), all looking at the table centre.
+EYES_M = ((0.05, -0.35, 0.60), (0.30, 0.10, 0.70), (-0.20, -0.25, 0.55), (0.0, 0.0, 0.80))
+DEPTH_NOISE_M = 0.001
+DROPOUT_FRACTION = 0.02
+MAX_IMAGE_PIXELS = 4096 * 4096
+SEED = 0
+STAGES = ("decode", "backproject", "preprocess", "normals", "sample", "inference",
+          "postprocess", "total")
+#: Level widths of the points-versus-time networks relative to N (the default config's
+#: 2048 -> 512 -> 128 centroids).
+LEVEL_FRACTIONS = (0.25, 0.0625)
+
+
+def scenes() -> list[Scene]:
+    """A few table-top scenes: the standard one, and clutter of boxes and cans."""
+    clutter = Scene(
+        boxes=(Box((-0.12, 0.05, 0.03), (0.10, 0.08, 0.06)), Box((0.08, -0.10, 0.04),
+                                                                 (0.06, 0.06, 0.08)),
+               Box((0.15, 0.12, 0.025), (0.12, 0.05, 0.05))),
+        cylinders=(Cylinder((0.0, 0.08), 0.035, 0.10), Cylinder((-0.05, -0.12), 0.03, 0.07)),
+    )
+    return [box_and_cylinder_scene(), clutter]
+
+
+def frames(count: int, rng: np.random.Generator) -> list[tuple[bytes, np.ndarray]]:
+    """``count`` (PNG bytes of uint16 millimetres, T_base_cam) frames."""
+    from PIL import Image
+
+    out = []
+    all_scenes = scenes()
+    for index in range(count):
+        T_base_cam = look_at(np.array(EYES_M[index % len(EYES_M)]), np.zeros(3))
+        depth_m = render_depth(all_scenes[index % len(all_scenes)], INTRINSICS, T_base_cam)
+        depth_m = depth_m + rng.normal(0.0, DEPTH_NOISE_M, depth_m.shape)
+        depth_m[rng.random(depth_m.shape) < DROPOUT_FRACTION] = 0.0
+        depth_mm = np.nan_to_num(depth_m * 1000.0, nan=0.0).clip(0, 65535).astype(np.uint16)
+        buffer = io.BytesIO()
+        Image.fromarray(depth_mm).save(buffer, format="PNG")
+        out.append((buffer.getvalue(), T_base_cam))
+    return out
+
+
+def percentile(values: Sequence[float], q: float) -> float:
+    return float(np.percentile(np.asarray(values, dtype=np.float64), q)) if values else float("nan")
+
+
+def time_predictor(predictor: Predictor, policy: str, data: list[tuple[bytes, np.ndarray]],
+                   repeats: int) -> dict[str, list[float]]:
+    """Per-stage milliseconds of decode + predict over every frame, ``repeats`` times."""
+    stages: dict[str, list[float]] = {}
+    params = PredictParams(policy=policy)
+    for png, T_base_cam in data:  # warm-up: caches of pixel rays, first-run allocations
+        predictor.predict(decode_png_depth(png, max_pixels=MAX_IMAGE_PIXELS) * 1e-3,
+                          INTRINSICS, T_base_cam, params)
+    for _ in range(repeats):
+        for png, T_base_cam in data:
+            start = time.perf_counter()
+            depth_m = decode_png_depth(png, max_pixels=MAX_IMAGE_PIXELS).astype(np.float32) * 1e-3
+            decode_ms = (time.perf_counter() - start) * 1e3
+            prediction = predictor.predict(depth_m, INTRINSICS, T_base_cam, params)
+            timings = dict(prediction.timings_ms)
+            timings["decode"] = decode_ms
+            timings["total"] = timings["total"] + decode_ms
+            timings["num_points"] = prediction.num_points
+            for key, value in timings.items():
+                stages.setdefault(key, []).append(float(value))
+    return stages
+
+
+def print_stages(title: str, columns: dict[str, dict[str, list[float]]]) -> None:
+    print(f"\n{title}")
+    names = list(columns)
+    print(f"  {'stage (ms)':<14}" + "".join(f"{n + ' p50':>16}{'p99':>8}" for n in names))
+    keys = [s for s in STAGES if any(s in c for c in columns.values())]
+    keys += sorted({k for c in columns.values() for k in c} - set(keys) - {"num_points"})
+    for key in keys:
+        row = f"  {key:<14}"
+        for name in names:
+            values = columns[name].get(key, [])
+            row += f"{percentile(values, 50):>16.1f}{percentile(values, 99):>8.1f}" if values \
+                else f"{'-':>16}{'-':>8}"
+        print(row)
+
+
+def time_server(model_dir: Path, data: list[tuple[bytes, np.ndarray]], repeats: int,
+                policy: str | None) -> list[float]:
+    """Wall milliseconds of ``POST /v1/predict`` through the app, in-process."""
+    from starlette.exceptions import StarletteDeprecationWarning
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", StarletteDeprecationWarning)
+        from fastapi.testclient import TestClient
+
+    from service.api.app import create_app
+    from service.settings import Settings
+
+    bodies = []
+    for png, T_base_cam in data:
+        body = {
+            "depth": {"encoding": "png", "data": base64.b64encode(png).decode(), "scale": 0.001},
+            "intrinsics": {"fx": INTRINSICS.fx, "fy": INTRINSICS.fy, "cx": INTRINSICS.cx,
+                           "cy": INTRINSICS.cy, "width": WIDTH, "height": HEIGHT},
+            "camera_to_base": T_base_cam.tolist(),
+            "top_k": 10,
+        }
+        if policy is not None:
+            body["policy"] = policy
+        bodies.append(json.dumps(body).encode())
+    walls: list[float] = []
+    with TestClient(create_app(Settings(model_dir=model_dir, log_level="WARNING"))) as client:
+        headers = {"content-type": "application/json"}
+        for body in bodies:
+            client.post("/v1/predict", content=body, headers=headers)
+        for _ in range(repeats):
+            for body in bodies:
+                start = time.perf_counter()
+                response = client.post("/v1/predict", content=body, headers=headers)
+                walls.append((time.perf_counter() - start) * 1e3)
+                if response.status_code != 200:
+                    raise SystemExit(f"server answered {response.status_code}: {response.text}")
+    return walls
+
+
+def export_network(num_points: int, out_dir: Path, preprocess: dict | None = None) -> Path:
+    """An UNTRAINED default-config network at ``num_points`` input points (timing only)."""
+    import torch
+
+    from model_export.config import BackboneConfig, SetAbstractionConfig, TrainConfig
+    from model_export.export import ExportInputs, export_model
+    from model_export.nets.grasp_net import GraspNet
+    from service.geometry.preprocess import PreprocessParams
+
+    base = TrainConfig()
+    levels = tuple(
+        SetAbstractionConfig(num_centroids=max(8, int(num_points * frac)), radii_m=lv.radii_m,
+                             num_samples=lv.num_samples, mlp_widths=lv.mlp_widths)
+        for lv, frac in zip(base.backbone.levels, LEVEL_FRACTIONS, strict=True)
+    )
+    backbone = BackboneConfig(**{**base.backbone.model_dump(), "num_points": num_points,
+                                 "levels": levels})
+    cfg = base.model_copy(update={"backbone": backbone, "name": f"untrained-{num_points}"})
+    torch.manual_seed(SEED)
+    net = GraspNet.from_config(cfg).eval()
+    params = dict(preprocess or PreprocessParams().to_dict())
+    params["num_points"] = num_points
+    info = ExportInputs(num_points=num_points, preprocess=params, cup_radius_m=0.01,
+                        positive_threshold=0.5, training_config=cfg.to_dict(),
+                        name=f"untrained-{num_points}", version="timing-only")
+    with warnings.catch_warnings(), contextlib.redirect_stderr(io.StringIO()):
+        warnings.simplefilter("ignore")
+        export_model(net, out_dir, info)
+    return out_dir
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--model", type=Path, default=None,
+                        help="model bundle (default: the bundled service/models/default)")
+    parser.add_argument("--frames", type=int, default=4)
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--points", default="512,1024,2048,4096",
+                        help="input sizes for points-versus-time ('' to skip)")
+    parser.add_argument("--threads", type=int, default=2, help="onnxruntime intra-op threads")
+    parser.add_argument("--no-server", action="store_true", help="skip the in-process server run")
+    parser.add_argument("--json", type=Path, default=None, help="also write the figures here")
+    args = parser.parse_args(argv)
+
+    rng = np.random.default_rng(SEED)
+    data = frames(args.frames, rng)
+    report: dict[str, object] = {"frames": args.frames, "repeats": args.repeats,
+                                 "image": f"{WIDTH}x{HEIGHT}", "cpus": os.cpu_count(),
+                                 "threads": args.threads}
+    with tempfile.TemporaryDirectory() as tmp:
+        model_dir = args.model or DEFAULT_MODEL_DIR
+        if not (model_dir / "manifest.json").is_file():
+            print(f"no model bundle at {model_dir}: exporting an UNTRAINED default network "
+                  "(timing only)")
+            model_dir = export_network(2048, Path(tmp) / "untrained-2048")
+        bundle = load_bundle(model_dir, SessionConfig(intra_op_threads=args.threads))
+        learned = LearnedPolicy(bundle)
+        from service.policies.analytic import AnalyticPolicy
+
+        predictor = Predictor({"learned": learned, "analytic": AnalyticPolicy()}, "learned")
+        print(f"model {bundle.manifest.name} {bundle.manifest.version} "
+              f"({bundle.manifest.num_points} points), {args.frames} frames x {args.repeats}, "
+              f"{WIDTH}x{HEIGHT}, onnxruntime threads {args.threads}")
+        columns = {"learned": time_predictor(predictor, "learned", data, args.repeats),
+                   "analytic": time_predictor(predictor, "analytic", data, args.repeats)}
+        print_stages("stages, decode + Predictor.predict (ms)", columns)
+        report["stages"] = {name: {k: {"p50": percentile(v, 50), "p99": percentile(v, 99)}
+                                   for k, v in col.items()} for name, col in columns.items()}
+
+        if not args.no_server:
+            server: dict[str, dict[str, float]] = {}
+            for name, policy in (("learned", None), ("analytic", "analytic")):
+                walls = time_server(model_dir, data, args.repeats, policy)
+                server[name] = {"p50": percentile(walls, 50), "p99": percentile(walls, 99)}
+            print("\nserver, POST /v1/predict in-process, decode to response (ms)")
+            for name, figures in server.items():
+                print(f"  {name:<10} p50 {figures['p50']:7.1f}   p99 {figures['p99']:7.1f}")
+            report["server"] = server
+
+        sizes = [int(p) for p in args.points.split(",") if p.strip()]
+        if sizes:
+            print("\npoints versus time (untrained networks, timing only; ms, p50)")
+            print(f"  {'N':>6}{'sample':>9}{'inference':>11}{'total':>9}{'ms/kpt':>9}")
+            rows = []
+            for num_points in sizes:
+                net_dir = export_network(num_points, Path(tmp) / f"n{num_points}",
+                                         bundle.manifest.preprocess)
+                policy = LearnedPolicy(load_bundle(net_dir, SessionConfig(
+                    intra_op_threads=args.threads)))
+                stages = time_predictor(Predictor({"learned": policy}, "learned"), "learned",
+                                        data, args.repeats)
+                row = {k: percentile(stages[k], 50) for k in ("sample", "inference", "total")}
+                row["num_points"] = num_points
+                rows.append(row)
+                print(f"  {num_points:>6}{row['sample']:>9.1f}{row['inference']:>11.1f}"
+                      f"{row['total']:>9.1f}{row['inference'] / num_points * 1e3:>9.2f}")
+            report["points_vs_time"] = rows
+    if args.json is not None:
+        args.json.write_text(json.dumps(report, indent=2) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
