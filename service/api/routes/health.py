@@ -17,8 +17,11 @@ STATUS_READY = "ready"
 
 
 @router.get("/healthz", response_model=HealthResponse, summary="Liveness")
-def healthz() -> HealthResponse:
-    """200 while the process lives and answers HTTP."""
+async def healthz() -> HealthResponse:
+    """200 while the process lives and answers HTTP.
+
+    ``async`` on purpose: liveness is answered on the event loop, so it stays fast
+    even when every worker thread is busy with inferences."""
     return HealthResponse(status=STATUS_OK)
 
 
@@ -28,7 +31,7 @@ def healthz() -> HealthResponse:
     summary="Readiness",
     responses={503: {"model": ErrorResponse, "description": "Not ready; the message says why."}},
 )
-def readyz(request: Request, metrics: MetricsDep) -> HealthResponse:
+async def readyz(request: Request, metrics: MetricsDep) -> HealthResponse:
     """200 once the default policy can answer (a verified learned model where one is
     configured); 503 ``not_ready`` with the reason (missing or corrupted model) before."""
     registry: PolicyRegistry | None = getattr(request.app.state, "registry", None)
