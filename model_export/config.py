@@ -218,12 +218,35 @@ class TrainConfig(_Strict):
             path.write_text(json.dumps(self.to_dict(), indent=2) + "\n")
 
 
-def load_config(path: str | Path, overrides: dict[str, Any] | None = None) -> TrainConfig:
-    """Read a YAML or JSON config; ``overrides`` maps dotted keys to values."""
-    path = Path(path)
+#: Config key naming another config file (relative to this one) to start from.
+BASE_KEY = "base"
+
+
+def _deep_merge(base: dict[str, Any], top: dict[str, Any]) -> dict[str, Any]:
+    out = dict(base)
+    for key, value in top.items():
+        if isinstance(value, dict) and isinstance(out.get(key), dict):
+            out[key] = _deep_merge(out[key], value)
+        else:
+            out[key] = value
+    return out
+
+
+def _read_tree(path: Path, depth: int = 0) -> dict[str, Any]:
+    if depth > 8:
+        raise ValueError(f"config {path}: '{BASE_KEY}' chain too deep")
     text = path.read_text()
-    data = yaml.safe_load(text) if path.suffix in (".yaml", ".yml") else json.loads(text)
-    data = data or {}
+    data = (yaml.safe_load(text) if path.suffix in (".yaml", ".yml") else json.loads(text)) or {}
+    base = data.pop(BASE_KEY, None)
+    if base is not None:
+        data = _deep_merge(_read_tree(path.parent / base, depth + 1), data)
+    return data
+
+
+def load_config(path: str | Path, overrides: dict[str, Any] | None = None) -> TrainConfig:
+    """Read a YAML or JSON config; a ``base: other.yaml`` key starts from that file
+    (nested sections merge key by key); ``overrides`` maps dotted keys to values."""
+    data = _read_tree(Path(path))
     for dotted, value in (overrides or {}).items():
         node = data
         *parents, leaf = dotted.split(".")

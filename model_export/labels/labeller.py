@@ -5,7 +5,8 @@ point it stands for: the noiseless ray hit through its pixel, or, where that is 
 from the observation (a flying pixel, a shadow edge), the nearest point of the true
 meshes. The cup then approaches that point along the TRUE outward normal, and
 ``service.scoring.suction.score_suction`` judges it (METHOD.md §7) on local ray-cast
-samples of the true meshes (``labels.surface``), with the object's true centre of mass
+samples of the true meshes (``labels.surface``: each contact's own polar ray pattern),
+with the object's true centre of mass
 and gravity along base -z. Points on the support (table, bin) are not objects: they get
 quality, seal and wrench 0 and no collision, without being scored.
 """
@@ -16,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from model_export.labels.surface import local_surface_samples
+from model_export.labels.surface import LocalSurface, local_surface_samples
 from model_export.render.raycast import NO_HIT, RenderedView
 from model_export.scenes.scene import Scene
 from service.scoring.suction import SurfaceIndex, score_suction
@@ -100,16 +101,18 @@ def score_contacts(
         return quality, seal, wrench, collision
     contacts = np.asarray(contacts_m, np.float64)[on_object]
     n = np.asarray(normals, np.float64)[on_object]
-    samples, obstacles = local_surface_samples(scene.raycaster(), contacts, n, cup_radius_m)
+    samples = local_surface_samples(scene.raycaster(), contacts, n, cup_radius_m)
     coms = np.array([o.com_base_m for o in scene.objects])[np.asarray(instance_ids)[on_object]]
     scores = score_suction(
-        SurfaceIndex(samples),
-        contacts,
+        LocalSurface(samples),
+        samples.contacts_m,
         -n,
         coms,
         GRAVITY_BASE,
         cup_radius_m,
-        obstacles=SurfaceIndex(obstacles),
+        obstacles=SurfaceIndex(samples.obstacle_points),
+        # One batch, so the seal check queries exactly the sampled contacts in order.
+        chunk=max(len(contacts), 1),
     )
     quality[on_object] = scores.quality
     seal[on_object] = scores.seal

@@ -8,22 +8,26 @@ a polar grid in the cup's plane: rings just inside and outside the cup radius wi
 into the cup), and a sparse pattern from behind the contact for the collision cylinder.
 Each ray returns the first true surface it meets, which is exactly what the cup meets
 along that line. Every returned point lies on the true surface, so the samples of many
-contacts can be pooled into one surface without corrupting any contact's score.
+contacts can be pooled without corrupting any contact's score; ``LocalSurface`` gives
+each contact its own samples, which is cheaper and sufficient.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 from model_export.render.raycast import NO_HIT, Raycaster
+from service.scoring.suction import SurfaceIndex
 
 #: Angular bins of the seal ring (METHOD.md §7).
 SEAL_RING_BINS = 72
 #: Rays per ring bin on each sample ring.
 RING_SAMPLES_PER_BIN = 2
 #: Sample rings at r + these offsets (metres); the ring band is |rho - r| < 1 mm.
-RING_OFFSETS_M = (-0.0006, 0.0, 0.0006)
-#: Radial spacing of the inner disc samples (metres) and their angular spacing (metres).
+RING_OFFSETS_M = (-0.0009, 0.0009)
+#: Radial and angular spacing of the disc samples inside the ring (metres).
 DISC_SPACING_M = 0.002
 #: Seal rays start this far in front of the contact along the outward normal (metres):
 #: above the 5 mm "rises into the cup" limit, below the collision cylinder's start.
@@ -31,6 +35,8 @@ SEAL_RAY_START_M = 0.012
 #: Collision cylinder along the approach behind the contact (METHOD.md §7), metres.
 COLLISION_START_M = 0.01
 COLLISION_END_M = 0.10
+#: Collision rays start just beyond the cylinder's far end (metres).
+COLLISION_RAY_START_M = COLLISION_END_M + 0.005
 #: Collision rays: radii as fractions of the cup radius, and rays per radius.
 COLLISION_RADII_FRACTIONS = (0.0, 0.5, 0.95)
 COLLISION_RAYS_PER_RADIUS = 12
@@ -74,48 +80,97 @@ def tangent_frames(normals: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return t1, t2
 
 
+@dataclass(frozen=True)
+class LocalSamples:
+    """Samples of the true surface around M contacts.
+
+    ``seal_points`` (K, 3) float64 are the seal-ray hits, grouped by contact:
+    ``seal_points[offsets[i]:offsets[i + 1]]`` belong to contact i. ``obstacle_points``
+    (L, 3) are hits at least ``COLLISION_START_M`` in front of the contact they were
+    cast for, i.e. inside some cup body's reach (the only samples the collision check
+    can use; keeping only those makes its query cheap).
+    """
+
+    contacts_m: np.ndarray
+    seal_points: np.ndarray
+    offsets: np.ndarray
+    obstacle_points: np.ndarray
+
+
 def local_surface_samples(
     raycaster: Raycaster,
     contacts_m: np.ndarray,
     normals: np.ndarray,
     cup_radius_m: float,
-) -> tuple[np.ndarray, np.ndarray]:
-    """True-surface samples around each contact, same frame as the scene, metres.
+) -> LocalSamples:
+    """Cast the seal and collision ray patterns of every contact (see module doc).
 
     Args:
         raycaster: the scene's true meshes.
-        contacts_m: (M, 3) contact points on the true surface.
+        contacts_m: (M, 3) contact points on the true surface, metres.
         normals: (M, 3) unit outward true normals; the cup approaches along -normal.
         cup_radius_m: suction cup radius.
-
-    Returns:
-        ``seal_points`` (K, 3) float64: the surface under each cup (seal rays), and
-        ``obstacle_points`` (L, 3) float64: hits at least ``COLLISION_START_M`` in front
-        of the contact they were cast for, i.e. inside some cup body's reach. Keeping
-        only those makes the collision query cheap; a contact's own rays find whatever
-        enters its own cylinder.
     """
-    contacts = np.asarray(contacts_m, np.float64)
-    if len(contacts) == 0:
-        return np.empty((0, 3)), np.empty((0, 3))
-    n = np.asarray(normals, np.float64)
+    contacts = np.asarray(contacts_m, np.float64).reshape(-1, 3)
+    n = np.asarray(normals, np.float64).reshape(-1, 3)
+    num = len(contacts)
+    if num == 0:
+        return LocalSamples(contacts, np.empty((0, 3)), np.zeros(1, np.int64), np.empty((0, 3)))
     t1, t2 = tangent_frames(n)
     seal, coll = _polar_pattern(cup_radius_m)
     out = []
-    for pattern, start in ((seal, SEAL_RAY_START_M), (coll, COLLISION_END_M + 0.005)):
+    for pattern, start in ((seal, SEAL_RAY_START_M), (coll, COLLISION_RAY_START_M)):
         # origins (M, P, 3): contact + start * n + a * t1 + b * t2
         origins = (
             contacts[:, None, :]
             + start * n[:, None, :]
             + pattern[None, :, 0, None] * t1[:, None, :]
             + pattern[None, :, 1, None] * t2[:, None, :]
-        )
-        dirs = np.broadcast_to(-n[:, None, :], origins.shape).reshape(-1, 3)
-        hits = raycaster.cast(origins.reshape(-1, 3), dirs)
+        ).reshape(-1, 3)
+        dirs = np.broadcast_to(-n[:, None, :], (num, len(pattern), 3)).reshape(-1, 3)
+        hits = raycaster.cast(origins, dirs)
         ok = hits.geometry != NO_HIT
-        height = start - np.where(ok, hits.t, np.inf)
-        pts = origins.reshape(-1, 3) + dirs * np.where(ok, hits.t, 0.0)[:, None]
-        out.append((pts[ok], pts[ok & (height >= COLLISION_START_M)]))
-    seal_points = out[0][0]
-    obstacle_points = np.vstack([out[0][1], out[1][1]])
-    return seal_points, obstacle_points
+        t = np.where(ok, hits.t, 0.0)
+        pts = origins + dirs * t[:, None]
+        # A first hit on a face looking the way the ray goes means the ray started
+        # inside a solid: the solid fills the cup body there, so its origin is an
+        # obstacle (hits beyond it would miss a solid taller than the ray's start).
+        inside = ok & (np.sum(hits.normals * dirs, axis=1) > 0)
+        obstacle = (ok & (start - t >= COLLISION_START_M)) | inside
+        out.append((pts, ok, np.where(inside[:, None], origins, pts)[obstacle]))
+    seal_pts, seal_ok, seal_obstacles = out[0]
+    counts = seal_ok.reshape(num, -1).sum(axis=1)
+    offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+    obstacles = np.vstack([seal_obstacles, out[1][2]])
+    return LocalSamples(contacts, seal_pts[seal_ok], offsets, obstacles)
+
+
+class LocalSurface:
+    """The true surface as seen by each contact's own samples (a scorer ``Surface``).
+
+    A query whose centres are exactly the sampled contacts, in order (how the seal
+    check asks), returns for centre i the points of contact i's own ray pattern within
+    the radius: every one a true surface point, and all the cup can meet, without the
+    neighbouring contacts' samples that would multiply the work. Any other query is
+    answered from all samples pooled in a KD-tree, which is always correct.
+    """
+
+    def __init__(self, samples: LocalSamples) -> None:
+        self.samples = samples
+        self._pooled: SurfaceIndex | None = None
+
+    def neighbourhoods(self, centres_m: np.ndarray, radius_m: float) -> tuple[np.ndarray, np.ndarray]:
+        centres = np.asarray(centres_m, np.float64).reshape(-1, 3)
+        s = self.samples
+        if centres.shape != s.contacts_m.shape or not np.array_equal(centres, s.contacts_m):
+            if self._pooled is None:
+                self._pooled = SurfaceIndex(s.seal_points)
+            return self._pooled.neighbourhoods(centres, radius_m)
+        owner = np.repeat(np.arange(len(centres), dtype=np.int64), np.diff(s.offsets))
+        d = s.seal_points - centres[owner]
+        near = np.einsum("ij,ij->i", d, d) <= radius_m * radius_m
+        return owner[near], s.seal_points[near]
+
+    def sample_spacing_m(self, centres_m: np.ndarray, radius_m: float) -> None:
+        # Two rays per ring bin: dense enough for the model as stated.
+        return None

@@ -15,7 +15,6 @@ import numpy as np
 import open3d as o3d
 
 from service.geometry.camera import CameraIntrinsics, pixel_rays
-from service.geometry.transform import transform_directions
 
 #: Geometry index of "no hit".
 NO_HIT = -1
@@ -112,9 +111,15 @@ def render_view(
     raycaster: Raycaster, intrinsics: CameraIntrinsics, T_base_cam: np.ndarray
 ) -> RenderedView:
     """Ray-cast every pixel centre of ``intrinsics`` from the camera at ``T_base_cam``."""
-    rays_cam = pixel_rays(intrinsics).reshape(-1, 3).astype(np.float64)
-    norms = np.linalg.norm(rays_cam, axis=1)
-    dirs_base = transform_directions(T_base_cam, rays_cam / norms[:, None])
+    rays_cam = pixel_rays(intrinsics).reshape(-1, 3)
+    norms = np.sqrt(np.einsum("ij,ij->i", rays_cam, rays_cam, dtype=np.float64))
+    # dirs_base = R @ (ray / |ray|), column by column (much faster than (N,3) @ (3,3)).
+    R = np.asarray(T_base_cam, np.float64)[:3, :3]
+    unit = [rays_cam[:, k] / norms for k in range(3)]
+    dirs_base = np.stack(
+        [R[row, 0] * unit[0] + R[row, 1] * unit[1] + R[row, 2] * unit[2] for row in range(3)],
+        axis=1,
+    )
     origin = np.broadcast_to(T_base_cam[:3, 3], dirs_base.shape)
     hits = raycaster.cast(origin, dirs_base)
     hit = hits.geometry != NO_HIT
