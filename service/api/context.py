@@ -30,6 +30,9 @@ _SANE_REQUEST_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._:\-]{0,127}$")
 #: Probe routes are logged at DEBUG so that kubelet and Prometheus don't flood the log.
 QUIET_ROUTES = frozenset({"/healthz", "/readyz", "/metrics"})
 _MS_PER_S = 1000.0
+#: Status recorded when no response was ever started (the client went away first),
+#: after the convention of nginx.
+STATUS_CLIENT_CLOSED = 499
 
 # Keys of the request's scope state shared with routes and other middleware.
 STATE_REQUEST_ID = "request_id"
@@ -68,7 +71,7 @@ class RequestContextMiddleware:
         state[STATE_REQUEST_ID] = request_id
         state[STATE_STARTED] = started
         state[STATE_LOG_FIELDS] = {}
-        outcome = {"status": 500, "started": False}
+        outcome = {"status": STATUS_CLIENT_CLOSED, "started": False}
 
         async def send_with_id(message: Message) -> None:
             if message["type"] == "http.response.start":

@@ -342,3 +342,9 @@ def test_fuzzed_multipart_file_never_gives_a_server_error(client, h, data: bytes
 def test_404_and_405_messages_name_the_path(client, h) -> None:
     h.assert_error(client.get("/v1/nothing"), 404, names="/v1/nothing: no such endpoint")
     h.assert_error(client.delete("/v1/models"), 405, names="method DELETE is not allowed")
+
+
+def test_malformed_multipart_is_400(client, h) -> None:
+    response = client.post("/v1/predict", content=b"garbage",
+                           headers={"Content-Type": "multipart/form-data"})
+    h.assert_error(response, 400, "bad_request", "boundary")
