@@ -53,7 +53,7 @@ from service.geometry.synthetic import (  # noqa: E402
 )
 from service.inference.manifest import load_bundle  # noqa: E402
 from service.inference.session import SessionConfig  # noqa: E402
-from service.policies.learned import LearnedPolicy  # noqa: E402
+from service.policies.learned import FastPath, LearnedPolicy  # noqa: E402
 from service.predictor import Predictor  # noqa: E402
 from service.types import PredictParams  # noqa: E402
 
@@ -224,6 +224,9 @@ def main(argv: list[str] | None = None) -> int:
                         help="input sizes for points-versus-time ('' to skip)")
     parser.add_argument("--threads", type=int, default=2, help="onnxruntime intra-op threads")
     parser.add_argument("--no-server", action="store_true", help="skip the in-process server run")
+    parser.add_argument("--plain", action="store_true",
+                        help="also time the learned policy without its fast path (Open3D "
+                        "normals of every point, plain FPS loop)")
     parser.add_argument("--json", type=Path, default=None, help="also write the figures here")
     args = parser.parse_args(argv)
 
@@ -248,7 +251,12 @@ def main(argv: list[str] | None = None) -> int:
               f"{WIDTH}x{HEIGHT}, onnxruntime threads {args.threads}")
         columns = {"learned": time_predictor(predictor, "learned", data, args.repeats),
                    "analytic": time_predictor(predictor, "analytic", data, args.repeats)}
-        print_stages("stages, decode + Predictor.predict (ms)", columns)
+        if args.plain:
+            plain = LearnedPolicy(bundle, FastPath(lazy_normals=False, bucket_fps=False))
+            columns["plain"] = time_predictor(Predictor({"learned": plain}, "learned"),
+                                              "learned", data, args.repeats)
+        print_stages("stages, decode + Predictor.predict (ms); 'plain' = learned without the "
+                     "fast path", columns)
         report["stages"] = {name: {k: {"p50": percentile(v, 50), "p99": percentile(v, 99)}
                                    for k, v in col.items()} for name, col in columns.items()}
 
