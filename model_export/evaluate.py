@@ -11,8 +11,9 @@ Rows (one per method):
 * ``analytic``: the service's analytic policy on the scene's depth image;
 * ``<name>/single_point``: the single-point scorer on fixed balanced candidates.
 
-The analytic policy picks points of its own cloud; each pick is judged by the label
-of the nearest network input point (the snap distance is reported).
+The analytic policy runs on the same input cloud as the networks (the scene's points,
+estimated normals and full depth image, as the service's preprocessing gives them), so
+its picks are rows of that cloud and carry their true-geometry labels.
 """
 
 from __future__ import annotations
@@ -155,6 +156,8 @@ def evaluate_network(module: GraspTrainModule, cfg: TrainConfig, source: SceneSo
             truth = np.take_along_axis(batch.labels.numpy(), cands, axis=1)
             single.counts = single.counts + M.ClassificationCounts.from_predictions(
                 logits >= 0.0, truth)
+            for _ in range(len(scenes)):
+                single.add(candidates=float(cands.shape[1]))
     return NetworkResult(classifier, sampler_acc if module.net.sampler is not None else None,
                          single, np.concatenate(pr_scores), np.concatenate(pr_labels),
                          sampler_scenes)
@@ -181,50 +184,60 @@ def equal_unique_rows(results: dict[str, NetworkResult]) -> dict[str, dict[str, 
     return rows
 
 
-def analytic_baseline(source: SceneSource, max_scenes: int = 0) -> dict[str, float]:
-    """The service's analytic policy on each scene's depth image (see module docstring)."""
+def record_cloud(scene: Any):
+    """The network's input points of a scene as a service ``Cloud`` (base frame), with the
+    scene's full depth image behind it, so the analytic policy scores exactly the points
+    the network scores and each pick has its true label."""
     from service.geometry.camera import CameraIntrinsics
-    from service.geometry.preprocess import preprocess
+    from service.geometry.preprocess import Cloud
+
+    T = np.asarray(scene.T_base_cam, dtype=np.float64)
+    rot, trans = T[:3, :3], T[:3, 3]
+    points_base = np.asarray(scene.points_base_m, dtype=np.float32)
+    normals_base = np.asarray(scene.normals_base, dtype=np.float32)
+    depth_mm = np.asarray(scene.depth_mm)
+    valid = depth_mm > 0
+    depth_m = np.where(valid, depth_mm.astype(np.float32) / 1000.0, np.nan).astype(np.float32)
+    height, width = depth_m.shape
+    return Cloud(
+        points_cam_m=((points_base - trans) @ rot).astype(np.float32),
+        points_base_m=points_base,
+        normals_cam=(normals_base @ rot).astype(np.float32),
+        normals_base=normals_base,
+        pixels_uv=np.asarray(scene.pixels_uv, dtype=np.float32),
+        T_base_cam=T,
+        frame="base",
+        intrinsics=CameraIntrinsics.from_matrix(scene.K, width, height),
+        depth_m=depth_m,
+        valid_mask=valid,
+        num_valid_pixels=int(valid.sum()),
+    )
+
+
+def analytic_baseline(source: SceneSource, max_scenes: int = 0) -> dict[str, float]:
+    """The service's analytic policy (``AnalyticPolicy.candidates``) on each scene's
+    network input cloud, judged like the networks: its candidates ranked by score."""
     from service.policies.analytic import AnalyticPolicy
 
     policy = AnalyticPolicy()
     threshold = positive_threshold(source)
     acc = MethodAccumulator()
     count = len(source) if max_scenes <= 0 else min(max_scenes, len(source))
-    snaps: list[float] = []
     for i in range(count):
         scene = source[i]
-        depth_mm = np.asarray(scene.depth_mm)
-        depth_m = depth_mm.astype(np.float32) / 1000.0
-        depth_m[depth_mm == 0] = np.nan
-        height, width = depth_m.shape
-        intrinsics = CameraIntrinsics.from_matrix(scene.K, width, height)
-        cloud = preprocess(depth_m, intrinsics, scene.T_base_cam, policy.preprocess_params)
         points = np.asarray(scene.points_base_m, dtype=np.float64)
         quality = np.asarray(scene.quality)
         labels = (quality >= threshold) & ~np.asarray(scene.collision, bool)
         if not labels.any():
             continue
-        cands = policy.candidates(cloud)
+        cands = policy.candidates(record_cloud(scene))
         if len(cands.indices) == 0:
             acc.add(pick_success_top1=0.0, **{f"pick_success_any_of_{FALLBACK_ATTEMPTS}": 0.0})
             continue
-        order = np.argsort(-np.asarray(cands.scores), kind="stable")
-        picked = cloud.points_base_m[np.asarray(cands.indices)[order]].astype(np.float64)
-        diff = picked[:, None, :] - points[None, :, :]
-        dist = np.sqrt((diff * diff).sum(-1))
-        nearest = dist.argmin(axis=1)
-        snaps.extend(dist[np.arange(len(nearest)), nearest][:FALLBACK_ATTEMPTS].tolist())
-        best = M.best_point_mask(quality)
-        values = {f"top{k}_distance_m": float(M.nearest_distance(picked[:k], points[best]).min())
-                  for k in TOP_K}
-        values["pick_success_top1"] = float(labels[nearest[0]])
-        values[f"pick_success_any_of_{FALLBACK_ATTEMPTS}"] = float(
-            labels[nearest[:FALLBACK_ATTEMPTS]].any())
-        acc.add(**values)
-    summary = acc.summary()
-    summary["snap_distance_m"] = M.nanmean(snaps)
-    return summary
+        ranked = M.rank_by_score(np.asarray(cands.indices), np.asarray(cands.scores))
+        _ranking_metrics(acc, points, ranked, quality, labels)
+        acc.add(candidates=float(len(ranked)))
+    return acc.summary()
 
 
 def network_rows(name: str, result: NetworkResult) -> dict[str, dict[str, float]]:

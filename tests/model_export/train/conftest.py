@@ -21,8 +21,8 @@ def _one_thread():
 def tiny_run(tmp_path):
     """Factory: the tiny config writing under tmp_path, no progress bar."""
 
-    def make(name: str = "run", **overrides) -> TrainConfig:
-        base = {"output_dir": str(tmp_path / name), "progress_bar": False, "num_threads": 1}
+    def make(run_dir: str = "run", **overrides) -> TrainConfig:
+        base = {"output_dir": str(tmp_path / run_dir), "progress_bar": False, "num_threads": 1}
         return load_config(TINY_CONFIG, {**base, **overrides})
 
     return make
