@@ -73,7 +73,8 @@ def plane_fit_normals(
         return np.zeros((0, 3), np.float32), np.zeros(0, np.int64)
     tree = tree if tree is not None else cKDTree(points_m)
     k = min(max_nn, tree.n)
-    dist, idx = tree.query(query, k=k, distance_upper_bound=radius_m, workers=-1)
+    dist, idx = tree.query(query, k=k, distance_upper_bound=radius_m,
+                            workers=-1 if len(query) >= 2048 else 1)
     dist = dist.reshape(len(query), k)
     idx = idx.reshape(len(query), k)
     valid = np.isfinite(dist)

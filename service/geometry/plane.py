@@ -8,7 +8,7 @@ import numpy as np
 
 #: Points drawn per RANSAC round at most (the inlier count of every hypothesis is taken
 #: over this subsample; the final plane is refitted on all inliers).
-RANSAC_SUBSAMPLE = 4000
+RANSAC_SUBSAMPLE = 2000
 
 
 @dataclass(frozen=True)
@@ -21,7 +21,8 @@ class Plane:
 
     def signed_distance(self, points_m: np.ndarray) -> np.ndarray:
         """(N,) signed distance of points (N, 3), metres, positive on the normal's side."""
-        return np.asarray(points_m, dtype=np.float64) @ self.normal + self.offset
+        points = np.asarray(points_m, dtype=np.float64)
+        return np.einsum("ij,j->i", points, self.normal) + self.offset
 
 
 def fit_plane_lstsq(points_m: np.ndarray) -> tuple[np.ndarray, float]:
@@ -60,11 +61,12 @@ def dominant_plane(
         return None
     normals = normals[ok] / norm[ok, None]
     offsets = -np.einsum("ij,ij->i", normals, triples[ok, 0])
-    counts = (np.abs(sub @ normals.T + offsets) <= distance_m).sum(axis=0)
+    # einsum, not ``@``: this thin product is faster without BLAS threads.
+    counts = (np.abs(np.einsum("ij,kj->ik", sub, normals) + offsets) <= distance_m).sum(axis=0)
     best = int(np.argmax(counts))
-    inliers = np.abs(p @ normals[best] + offsets[best]) <= distance_m
+    inliers = np.abs(np.einsum("ij,j->i", p, normals[best]) + offsets[best]) <= distance_m
     if inliers.sum() < max(3, min_inlier_fraction * num):
         return None
     normal, offset = fit_plane_lstsq(p[inliers])
-    inliers = np.abs(p @ normal + offset) <= distance_m
+    inliers = np.abs(np.einsum("ij,j->i", p, normal) + offset) <= distance_m
     return Plane(normal=normal, offset=offset, inliers=inliers)

@@ -61,19 +61,36 @@ def is_identity(T: np.ndarray, tol: float = IDENTITY_TOL) -> bool:
     return bool(np.max(np.abs(np.asarray(T, dtype=np.float64) - np.eye(4))) <= tol)
 
 
+def _rotate(R: np.ndarray, vectors: np.ndarray, t: np.ndarray | None) -> np.ndarray:
+    # Column by column rather than ``vectors @ R.T``: a (N, 3) x (3, 3) product goes to
+    # BLAS, whose thread pool costs more than the arithmetic for this shape (and much
+    # more on a busy machine).
+    dtype = vectors.dtype if vectors.dtype.kind == "f" else np.float64
+    v = vectors.astype(dtype, copy=False).reshape(-1, 3)
+    out = np.empty(v.shape, dtype=dtype)
+    x, y, z = v[:, 0], v[:, 1], v[:, 2]
+    for i in range(3):
+        row = R[i].astype(dtype)
+        np.multiply(x, row[0], out=out[:, i])
+        out[:, i] += y * row[1]
+        out[:, i] += z * row[2]
+        if t is not None:
+            out[:, i] += t[i]
+    return out.reshape(vectors.shape)
+
+
 def transform_points(T: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """Apply the rigid ``T`` (4, 4) to points (N, 3): ``R p + t``; keeps the input dtype."""
+    """Apply the rigid ``T`` (4, 4) to points (N, 3): ``R p + t``; keeps a float dtype."""
     points = np.asarray(points)
-    R = T[:3, :3].astype(points.dtype if points.dtype.kind == "f" else np.float64)
-    t = T[:3, 3].astype(R.dtype)
-    return points @ R.T + t
+    T = np.asarray(T, dtype=np.float64)
+    return _rotate(T[:3, :3], points, T[:3, 3])
 
 
 def transform_directions(T: np.ndarray, directions: np.ndarray) -> np.ndarray:
     """Rotate directions (N, 3) by the rotation block of ``T`` only (no translation)."""
     directions = np.asarray(directions)
-    R = T[:3, :3].astype(directions.dtype if directions.dtype.kind == "f" else np.float64)
-    return directions @ R.T
+    T = np.asarray(T, dtype=np.float64)
+    return _rotate(T[:3, :3], directions, None)
 
 
 def invert_rigid(T: np.ndarray) -> np.ndarray:

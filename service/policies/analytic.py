@@ -54,6 +54,7 @@ from service.geometry.sampling import farthest_point_sampling
 from service.scoring.suction import (
     DepthSurface,
     SuctionModelParams,
+    Surface,
     SurfaceIndex,
     score_suction,
 )
@@ -87,9 +88,10 @@ WARN_NO_CANDIDATES = "no surface off the support plane to grasp"
 ANALYTIC_PREPROCESS = PreprocessParams(
     pixel_stride=2,
     voxel_size_m=0.008,
-    outlier_method="statistical",
-    outlier_num_neighbors=8,
-    outlier_std_ratio=3.0,
+    # Flying pixels sit at depth discontinuities, where the depth-image normals are
+    # invalid, and those points are never candidates; a neighbour-statistics pass
+    # would cost a third of the budget for nothing more.
+    outlier_method="none",
     normal_method="view",
 )
 
@@ -132,8 +134,46 @@ def _identity(params: AnalyticParams, preprocess: PreprocessParams) -> ModelIden
     return ModelIdentity(POLICY_NAME, POLICY_VERSION, hashlib.sha256(blob).hexdigest())
 
 
+class GatheredSurface:
+    """One gather of a surface's neighbourhoods around fixed centres at the largest
+    radius any later query will use; later queries (same centres, smaller radii) are
+    filters of it. The footprint normals and the seal share one image gather."""
+
+    def __init__(self, surface: Surface, centres_m: np.ndarray, radius_m: float) -> None:
+        self.surface = surface
+        self.centres_m = np.asarray(centres_m, dtype=np.float64)
+        self.radius_m = radius_m
+        self.owner, self.points = surface.neighbourhoods(self.centres_m, radius_m)
+        d = np.asarray(self.points, dtype=np.float64) - self.centres_m[self.owner]
+        self._dist_sq = np.einsum("ij,ij->i", d, d)
+
+    def neighbourhoods(
+        self, centres_m: np.ndarray, radius_m: float
+    ) -> tuple[np.ndarray, np.ndarray]:
+        if radius_m > self.radius_m + 1e-12 or not np.array_equal(centres_m, self.centres_m):
+            return self.surface.neighbourhoods(centres_m, radius_m)
+        keep = self._dist_sq <= radius_m * radius_m
+        return self.owner[keep], self.points[keep]
+
+    def sample_spacing_m(self, centres_m: np.ndarray, radius_m: float) -> np.ndarray | None:
+        return self.surface.sample_spacing_m(centres_m, radius_m)
+
+
+def seal_query_radius(
+    surface: Surface, contacts_m: np.ndarray, cup_radius_m: float, params: SuctionModelParams
+) -> float:
+    """The largest radius ``seal_scores`` will query ``surface`` with at these contacts."""
+    window = params.seal_height_window * cup_radius_m
+    spacing = surface.sample_spacing_m(contacts_m, math.hypot(cup_radius_m + params.ring_band_m,
+                                                              window))
+    band = params.ring_band_m
+    if spacing is not None and len(spacing):
+        band = max(band, params.spacing_band_factor * float(np.max(spacing)))
+    return math.hypot(cup_radius_m + band, window)
+
+
 def footprint_normals(
-    surface: DepthSurface, contacts_cam_m: np.ndarray, radius_m: float
+    surface: Surface, contacts_cam_m: np.ndarray, radius_m: float
 ) -> np.ndarray:
     """Unit normals (M, 3) of the plane fitted to the readings within ``radius_m`` of each
     contact (camera frame), oriented toward the camera."""
@@ -346,10 +386,13 @@ class AnalyticPolicy:
         n = min(p.num_candidates, len(pool))
         picks = pool[farthest_point_sampling(cloud.points_cam_m[pool], n)]
         contacts = cloud.points_cam_m[picks].astype(np.float64)
-        normals = footprint_normals(surface, contacts, cup_radius_m)
+        gathered = GatheredSurface(
+            surface, contacts, seal_query_radius(surface, contacts, cup_radius_m, p.suction)
+        )
+        normals = footprint_normals(gathered, contacts, cup_radius_m)
         com = centres_of_mass(obstacles, labels, picks, p.com_radius_m, up)
         scores = score_suction(
-            surface, contacts, -normals, com, -up, cup_radius_m,
+            gathered, contacts, -normals, com, -up, cup_radius_m,
             obstacles=obstacles, params=p.suction, chunk=max(1, n),
         )
         good = scores.quality > p.min_quality

@@ -83,6 +83,11 @@ class Surface(Protocol):
         ...
 
 
+#: Ball queries over fewer centres than this run on one thread: starting worker
+#: threads costs more than it saves for a few hundred queries.
+PARALLEL_QUERY_MIN = 2048
+
+
 class SurfaceIndex:
     """A point set (dense mesh samples, or any cloud) behind a KD-tree."""
 
@@ -101,7 +106,10 @@ class SurfaceIndex:
         centres = np.asarray(centres_m, dtype=np.float64).reshape(-1, 3)
         if len(self) == 0 or len(centres) == 0:
             return np.zeros(0, np.int64), np.zeros(0, np.int64)
-        lists = self.tree.query_ball_point(centres, r=radius_m, workers=-1, return_sorted=False)
+        workers = -1 if len(centres) >= PARALLEL_QUERY_MIN else 1
+        lists = self.tree.query_ball_point(
+            centres, r=radius_m, workers=workers, return_sorted=False
+        )
         counts = np.fromiter((len(x) for x in lists), dtype=np.int64, count=len(lists))
         if counts.sum() == 0:
             return np.zeros(0, np.int64), np.zeros(0, np.int64)
