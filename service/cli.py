@@ -30,7 +30,11 @@ def _add_serve_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--host", help="interface to bind (default 127.0.0.1)")
     parser.add_argument("--port", type=int, help="TCP port (default 8000)")
     parser.add_argument("--model", type=Path, metavar="PATH",
-                        help="model directory (or a directory of them) to serve")
+                        help="model directory (or a directory of them) to serve; default: "
+                        "SUCTION_GRASP_MODEL_DIR, else the bundled default model if installed")
+    parser.add_argument("--no-bundled-model", action="store_true",
+                        help="without --model or SUCTION_GRASP_MODEL_DIR, serve the analytic "
+                        "policy only instead of the bundled model")
     parser.add_argument("--log-format", choices=["json", "text"], help="default json")
     parser.add_argument("--log-level", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
     parser.set_defaults(func=run_serve)
@@ -48,7 +52,13 @@ def register(subparsers: Any) -> argparse.ArgumentParser:
 
 
 def settings_from_args(args: argparse.Namespace) -> Any:
-    """``Settings`` from the environment with the command-line options applied."""
+    """``Settings`` from the environment with the command-line options applied.
+
+    When neither ``--model`` nor ``SUCTION_GRASP_MODEL_DIR`` names a model, the bundled
+    default model (``service/models/default``) is served if this installation has one
+    (API.md: ``make serve`` serves the bundled default model).
+    """
+    from service.models import bundled_model_dir
     from service.settings import Settings
 
     overrides: dict[str, Any] = {}
@@ -57,7 +67,12 @@ def settings_from_args(args: argparse.Namespace) -> Any:
         value = getattr(args, option, None)
         if value is not None:
             overrides[name] = value
-    return Settings(**overrides)
+    settings = Settings(**overrides)
+    bundled = bundled_model_dir()
+    if settings.model_dir is None and bundled is not None and not args.no_bundled_model:
+        settings = settings.model_copy(update={"model_dir": bundled})
+        logger.info("serving the bundled default model from %s", bundled)
+    return settings
 
 
 def serve(settings: Any) -> int:

@@ -112,7 +112,7 @@ def test_serve_command_answers_logs_json_and_stops_on_sigterm(tmp_path) -> None:
     env = {**os.environ, "SUCTION_GRASP_MAX_INFLIGHT": "1"}
     process = subprocess.Popen(
         [sys.executable, "-m", "service.cli", "serve", "--host", "127.0.0.1",
-         "--port", str(port), "--log-format", "json"],
+         "--port", str(port), "--log-format", "json", "--no-bundled-model"],
         cwd=REPO_ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
     )
     try:
@@ -165,3 +165,43 @@ def test_serve_with_invalid_settings_exits_2(monkeypatch: pytest.MonkeyPatch, ca
     monkeypatch.setenv("SUCTION_GRASP_MAX_INFLIGHT", "0")
     assert cli.main(["serve", "--port", "9002"]) == cli.EXIT_BAD_SETTINGS
     assert "max_inflight" in capsys.readouterr().err
+
+
+def _serve_args(*argv: str):
+    import argparse
+
+    from service import cli
+
+    parser = argparse.ArgumentParser()
+    cli.register(parser.add_subparsers())
+    return parser.parse_args(["serve", *argv])
+
+
+@pytest.fixture
+def bundled(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> Path:
+    import service.models
+
+    monkeypatch.delenv("SUCTION_GRASP_MODEL_DIR", raising=False)
+    monkeypatch.setattr(service.models, "bundled_model_dir", lambda: tmp_path)
+    return tmp_path
+
+
+def test_serve_defaults_to_the_bundled_model(bundled: Path) -> None:
+    from service import cli
+
+    assert cli.settings_from_args(_serve_args()).model_dir == bundled
+
+
+def test_serve_model_option_and_environment_beat_the_bundled_model(
+        bundled: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    from service import cli
+
+    assert cli.settings_from_args(_serve_args("--model", "mine")).model_dir == Path("mine")
+    monkeypatch.setenv("SUCTION_GRASP_MODEL_DIR", "from-env")
+    assert cli.settings_from_args(_serve_args()).model_dir == Path("from-env")
+
+
+def test_serve_can_skip_the_bundled_model(bundled: Path) -> None:
+    from service import cli
+
+    assert cli.settings_from_args(_serve_args("--no-bundled-model")).model_dir is None
