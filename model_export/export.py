@@ -433,6 +433,10 @@ def render_model_card(manifest: Manifest, dataset_description: str) -> str:
         "",
     ]
     if manifest.training:
+        wall_s = manifest.training.get("wall_time_s")
+        if isinstance(wall_s, int | float):
+            lines.append(f"- training time: {wall_s / 60.0:.1f} min of wall clock on this "
+                         "project's CPU machine")
         lines += [f"- {key}: {_fmt(value)}" for key, value in sorted(manifest.training.items())]
     else:
         lines.append("- no training facts were recorded in the checkpoint")
@@ -694,6 +698,10 @@ def export_checkpoint(
         source = f"dataset:{split}"
         if not scenes:
             raise ExportError(f"no scenes in split {split!r} under {root}")
+        if len(scenes) < parity_scenes:
+            # A small split still gets the full count: synthetic clouds make up the rest.
+            scenes += synthetic_scenes(num_points, parity_scenes - len(scenes))
+            source += "+synthetic"
 
     def recorded(key: str) -> Any:
         if key in checkpoint:
