@@ -6,6 +6,7 @@ import base64
 import contextlib
 import io
 import struct
+import warnings
 import zlib
 from collections.abc import Callable
 
@@ -133,6 +134,26 @@ def test_pillow_bomb_guard_is_mapped_to_413(monkeypatch: pytest.MonkeyPatch) -> 
     monkeypatch.setattr(Image, "MAX_IMAGE_PIXELS", 10)
     with pytest.raises(PayloadTooLargeError, match="too large to decode"):
         codec.decode_png_depth(_png(_depth_mm(8, 8)), max_pixels=MAX_PIXELS)
+
+
+def test_pillow_bomb_warning_as_error_is_413(monkeypatch: pytest.MonkeyPatch) -> None:
+    # Between Pillow's limit and twice it Pillow only warns; where warnings are errors
+    # (this suite) the warning is raised and must still become a 413.
+    monkeypatch.setattr(Image, "MAX_IMAGE_PIXELS", 40)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", Image.DecompressionBombWarning)
+        with pytest.raises(PayloadTooLargeError):
+            codec.decode_png_depth(_png(_depth_mm(8, 8)), max_pixels=MAX_PIXELS)
+
+
+def test_pillow_bomb_warning_ignored_still_decodes(monkeypatch: pytest.MonkeyPatch) -> None:
+    # Where warnings are only logged, our own limit (here above Pillow's) decides.
+    monkeypatch.setattr(Image, "MAX_IMAGE_PIXELS", 40)
+    depth = _depth_mm(8, 8)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", Image.DecompressionBombWarning)
+        decoded = codec.decode_png_depth(_png(depth), max_pixels=MAX_PIXELS)
+    np.testing.assert_array_equal(decoded, depth)
 
 
 # --------------------------------------------------------------------------- TIFF
