@@ -62,6 +62,7 @@ def sustained(load_benchmark, server, body):
     result = load_benchmark.run_level(
         server.url, body, CLIENTS, SUSTAINED_S, max_requests=SUSTAINED_MAX_REQUESTS,
     )
+    result.server_rss_mib, result.server_peak_rss_mib = load_benchmark.rss_mib(server.pid)
     print(f"\nsustained {CLIENTS} clients: {result.summary()}")
     return result
 
