@@ -87,8 +87,9 @@ class SelectionSamplerConfig(_Strict):
     """LSNet-style selection matrix (METHOD.md §4)."""
 
     num_samples: int = Field(default=64, gt=0)
-    local_widths: tuple[int, ...] = (64, 64)
-    head_widths: tuple[int, ...] = (128, 128)
+    local_widths: tuple[int, ...] = (64,)
+    #: Hidden layers after the local+global concatenation; the output layer (-> M) follows.
+    head_widths: tuple[int, ...] = (64,)
     temperature: float = Field(default=0.033, gt=0.0)
     #: r of gamma = r ** (step / decay_steps), the bound of the uniform relaxation noise.
     relaxation_base: float = Field(default=0.5, ge=0.0, le=1.0)

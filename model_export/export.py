@@ -130,19 +130,24 @@ def _single_file_model_bytes(program: Any) -> bytes:
     for initializer in proto.graph.initializer:
         if initializer.data_location == initializer.EXTERNAL:
             raise ExportError(
-                f"initializer {initializer.name!r} is stored externally; the bundle must be one file"
+                f"initializer {initializer.name!r} is stored externally; "
+                "the bundle must be one file"
             )
     return proto.SerializeToString()
 
 
-def _specs_from_session(session: GraspSession) -> tuple[tuple[TensorSpec, ...], tuple[TensorSpec, ...]]:
+def _specs_from_session(
+    session: GraspSession,
+) -> tuple[tuple[TensorSpec, ...], tuple[TensorSpec, ...]]:
     def spec(sig: Any) -> TensorSpec:
         return TensorSpec(name=sig.name, dtype=sig.dtype, shape=list(sig.shape))
 
     return tuple(spec(s) for s in session.inputs), tuple(spec(s) for s in session.outputs)
 
 
-def export_graph(model: torch.nn.Module, num_points: int, *, optimize: bool = True) -> ExportedGraph:
+def export_graph(
+    model: torch.nn.Module, num_points: int, *, optimize: bool = True
+) -> ExportedGraph:
     """Trace ``model`` (eval mode) for a batch of one cloud of ``num_points`` into ONNX bytes.
 
     The graph's inputs are ``points`` and ``normals`` (1, N, 3) float32; its outputs
@@ -175,7 +180,8 @@ def export_graph(model: torch.nn.Module, num_points: int, *, optimize: bool = Tr
     onnx_bytes = _single_file_model_bytes(program)
     session = GraspSession(onnx_bytes, SessionConfig(warmup_runs=0))
     inputs, outputs = _specs_from_session(session)
-    if tuple(s.name for s in inputs) != INPUT_NAMES or tuple(s.name for s in outputs) != OUTPUT_NAMES:
+    names_in, names_out = tuple(s.name for s in inputs), tuple(s.name for s in outputs)
+    if names_in != INPUT_NAMES or names_out != OUTPUT_NAMES:
         raise ExportError(
             f"exported graph has inputs {[s.name for s in inputs]} and outputs "
             f"{[s.name for s in outputs]}; expected {list(INPUT_NAMES)} -> {list(OUTPUT_NAMES)}"
@@ -207,7 +213,8 @@ def check_parity(
     failures: list[str] = []
     for scene in scenes:
         with torch.no_grad():
-            ref = model(torch.from_numpy(scene.points_m)[None], torch.from_numpy(scene.normals)[None])
+            ref = model(torch.from_numpy(scene.points_m)[None],
+                        torch.from_numpy(scene.normals)[None])
         ref_points, ref_idx, ref_samples = (t[0].cpu().numpy() for t in ref)
         got = session.run(scene.points_m, scene.normals)
         for label, array in (("torch", ref_points), ("torch", ref_samples),

@@ -117,7 +117,10 @@ class SceneGenerator:
             shadow = stereo_shadow_mask(
                 scene.raycaster(), view, scene.T_base_cam, scene.preset.baseline_m
             )
-        depth_mm = apply_sensor_model(view.depth_m, view.cos_incidence, sensor, rng, shadow)
+        depth_mm = apply_sensor_model(
+            view.depth_m, view.cos_incidence, sensor, rng, shadow,
+            instance_map=scene.instance_of_geometry(view.geometry),
+        )
         depth_m = depth_mm.astype(np.float32) * np.float32(DEPTH_UNIT_M)
         cloud = preprocess(
             depth_m, scene.intrinsics, scene.T_base_cam, cfg.preprocess,

@@ -218,8 +218,9 @@ class FeaturePropagation(nn.Module):
         sq, idx = knn(fine_xyz.detach(), coarse_xyz.detach(), self.k)
         weights = 1.0 / (sq + INTERPOLATION_EPS_M2)
         weights = weights / weights.sum(dim=-1, keepdim=True)
-        neighbours = gather_points(coarse_features, idx)  # (B, N, k, C)
-        interpolated = torch.matmul(weights.unsqueeze(-2), neighbours).squeeze(-2)
+        # Broadcast multiply-and-sum: a batched (1 x k) @ (k x C) matmul per point is
+        # several times slower on CPU, forward and backward.
+        interpolated = (gather_points(coarse_features, idx) * weights.unsqueeze(-1)).sum(dim=2)
         return self.mlp(torch.cat([interpolated, fine_features], dim=-1))
 
 

@@ -20,6 +20,9 @@ Applied in this order to the z-depth image (metres), all randomness from one
    pixel reports a depth mixed uniformly between its own and that neighbour's.
 5. **Dropout holes**: blobs (a smooth random field thresholded at its quantile) that
    cover exactly ``hole_fraction`` of the image, blob scale ``hole_scale_px``.
+   **Hard materials**: each object is, with probability ``material_dropout_probability``,
+   dark, shiny or transparent; blobs covering a fraction drawn from
+   ``material_dropout_fraction`` of its pixels report nothing.
 6. **Range and quantisation**: no depth outside [``min_depth_m``, ``max_depth_m``];
    round to ``quantisation_m`` (1 mm) and store as uint16 millimetres (0 = none).
 """
@@ -59,6 +62,8 @@ class SensorModel:
     discontinuity_m: float = 0.02
     hole_fraction: float = 0.01
     hole_scale_px: float = 4.0
+    material_dropout_probability: float = 0.1
+    material_dropout_fraction: tuple[float, float] = (0.3, 1.0)
     min_depth_m: float = 0.16
     max_depth_m: float = 3.0
     quantisation_m: float = DEPTH_UNIT_M
@@ -73,14 +78,16 @@ class SensorModel:
         return self.tof_noise_floor_m + self.tof_noise_fraction * z
 
     def to_dict(self) -> dict:
-        return asdict(self)
+        out = asdict(self)
+        out["material_dropout_fraction"] = list(self.material_dropout_fraction)
+        return out
 
     @classmethod
     def sample(cls, preset: SensorPreset, focal_px: float, rng: np.random.Generator) -> SensorModel:
         """A random sensor of the preset's kind, spanning good to poor units and scenes."""
         common = {
             "focal_px": float(focal_px),
-            "noise_correlation": float(rng.uniform(0.2, 0.8)),
+            "noise_correlation": float(rng.uniform(0.3, 0.8)),
             "noise_correlation_px": float(rng.uniform(1.0, 2.5)),
             "grazing_start_deg": float(rng.uniform(65.0, 78.0)),
             "hole_fraction": float(rng.uniform(0.0, 0.03)),
@@ -90,7 +97,7 @@ class SensorModel:
             return cls(
                 kind="stereo",
                 baseline_m=preset.baseline_m,
-                disparity_noise_px=float(rng.uniform(0.05, 0.15)),
+                disparity_noise_px=float(rng.uniform(0.04, 0.12)),
                 flying_pixel_probability=float(rng.uniform(0.05, 0.35)),
                 **common,
             )
@@ -164,18 +171,45 @@ def _flying_pixels(
     return out
 
 
+def material_dropout_mask(
+    instance_map: np.ndarray, model: SensorModel, rng: np.random.Generator
+) -> np.ndarray:
+    """(H, W) bool: pixels of "hard material" objects that report nothing.
+
+    ``instance_map`` (H, W) int: object instance per pixel, negative = not an object.
+    """
+    mask = np.zeros(instance_map.shape, dtype=bool)
+    ids = np.unique(instance_map[instance_map >= 0])
+    hard = ids[rng.random(len(ids)) < model.material_dropout_probability]
+    if len(hard) == 0:
+        return mask
+    field = ndimage.gaussian_filter(rng.standard_normal(instance_map.shape), model.hole_scale_px,
+                                    mode="wrap")
+    for i in hard:
+        pixels = instance_map == i
+        fraction = rng.uniform(*model.material_dropout_fraction)
+        values = field[pixels]
+        k = int(round(fraction * values.size))
+        if k > 0:
+            threshold = np.partition(values, values.size - k)[values.size - k]
+            mask |= pixels & (field >= threshold)
+    return mask
+
+
 def apply_sensor_model(
     depth_m: np.ndarray,
     cos_incidence: np.ndarray,
     model: SensorModel,
     rng: np.random.Generator,
     shadow_mask: np.ndarray | None = None,
+    instance_map: np.ndarray | None = None,
 ) -> np.ndarray:
     """Noiseless z-depth (H, W) float metres (NaN = no hit) -> sensor depth, uint16 mm.
 
     ``cos_incidence`` (H, W) is the cosine between viewing ray and surface normal;
     ``shadow_mask`` (H, W) bool marks stereo shadows (ignored when the model has
-    ``stereo_shadows`` off). Returns (H, W) uint16, millimetres, 0 = no reading.
+    ``stereo_shadows`` off); ``instance_map`` (H, W) int (object instance, < 0 = none)
+    enables hard-material dropout. Returns (H, W) uint16, millimetres, 0 = no reading.
     """
     depth = np.asarray(depth_m, np.float64)
     shape = depth.shape
@@ -190,6 +224,8 @@ def apply_sensor_model(
     noisy[rng.random(shape) < p_grazing] = np.nan
     noisy = _flying_pixels(noisy, model, rng)
     noisy[hole_mask(shape, model.hole_fraction, model.hole_scale_px, rng)] = np.nan
+    if instance_map is not None:
+        noisy[material_dropout_mask(instance_map, model, rng)] = np.nan
     with np.errstate(invalid="ignore"):
         in_range = (noisy >= model.min_depth_m) & (noisy <= model.max_depth_m)
     steps = np.zeros(shape, dtype=np.float64)

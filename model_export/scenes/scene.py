@@ -46,7 +46,7 @@ PLACEMENT_TRIES = 4
 #: Objects whose top ends up this high above the support are rejected (towers).
 MAX_STACK_HEIGHT_M = 0.40
 #: Workspace box margin around the objects (x, y), metres, drawn per scene.
-WORKSPACE_MARGIN_RANGE_M = (0.03, 0.12)
+WORKSPACE_MARGIN_RANGE_M = (0.01, 0.08)
 #: Workspace box: below the support top and above the tallest object, metres.
 WORKSPACE_BELOW_M = 0.02
 WORKSPACE_ABOVE_M = 0.10

@@ -125,3 +125,19 @@ def test_stereo_shadow_falls_beside_an_object_opposite_the_baseline():
     assert np.all(shadow_cols < box_cols.min())
     no_baseline = stereo_shadow_mask(scene.raycaster(), view, scene.T_base_cam, 0.0)
     assert not no_baseline.any()
+
+
+def test_hard_material_objects_lose_the_claimed_share_of_pixels():
+    from model_export.render.sensor import material_dropout_mask
+
+    instance = np.full(SHAPE, -1)
+    instance[50:150, 50:150] = 0
+    instance[50:150, 200:300] = 1
+    model = replace(NOISE_ONLY, material_dropout_probability=1.0,
+                    material_dropout_fraction=(0.4, 0.4))
+    mask = material_dropout_mask(instance, model, np.random.default_rng(7))
+    assert not mask[instance < 0].any()
+    for i in (0, 1):
+        assert abs(mask[instance == i].mean() - 0.4) < 1e-3
+    never = replace(model, material_dropout_probability=0.0)
+    assert not material_dropout_mask(instance, never, np.random.default_rng(7)).any()
