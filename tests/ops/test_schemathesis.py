@@ -73,6 +73,8 @@ SENT: Counter[str] = Counter()
 STATUSES: Counter[int] = Counter()
 #: 503s for the learned policy while no learned model is loaded.
 UNLOADED_MODEL_503: Counter[str] = Counter()
+#: Statuses of the auth-on run.
+AUTH_STATUSES: Counter[int] = Counter()
 #: 200 answers of the decodable run, with and without grasps.
 DECODABLE_OK: Counter[str] = Counter()
 
@@ -144,6 +146,30 @@ schema = schemathesis.openapi.from_asgi("/openapi.json", APP, config=CONFIG)
 decodable_schema = schemathesis.openapi.from_asgi(
     "/openapi.json", APP, config=DECODABLE_CONFIG
 ).include(path="/v1/predict", method="POST")
+
+
+#: The production configuration (docker/k8s/configmap.yaml) has authentication on:
+#: a third run fuzzes that app with a valid key on every request.
+API_KEY = "fuzzing-key-0123456789abcdef"
+MAX_AUTH_EXAMPLES = 20
+AUTH_CONFIG = SchemathesisConfig.from_dict(
+    {
+        "seed": SEED,
+        "generation": {"max-examples": MAX_AUTH_EXAMPLES},
+        "phases": {"coverage": {"enabled": False}, "stateful": {"enabled": False}},
+        "auth": {"openapi": {"bearerAuth": {"bearer": API_KEY},
+                             "apiKeyHeader": {"api_key": API_KEY}}},
+        "checks": {
+            "positive_data_acceptance": {
+                "expected-statuses": ["2xx", *SEMANTIC_REJECTIONS, "503"],
+            },
+        },
+    }
+)
+AUTH_APP = app_module.create_app(
+    Settings(auth_enabled=True, api_keys=[API_KEY], log_level="WARNING", model_dir=MODEL_DIR)
+)
+auth_schema = schemathesis.openapi.from_asgi("/openapi.json", AUTH_APP, config=AUTH_CONFIG)
 
 
 def _png_b64(depth_mm: np.ndarray) -> str:
@@ -231,13 +257,32 @@ def test_predict_with_decodable_images_conforms_to_its_schema(case):
         DECODABLE_OK.update(["200", "with grasps" if response.json()["grasps"] else "empty"])
 
 
+@auth_schema.parametrize()
+@settings(
+    deadline=None,
+    suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much,
+                           HealthCheck.data_too_large],
+)
+def test_api_with_auth_on_conforms_to_its_schema(case):
+    response = case.call_and_validate(
+        excluded_checks=[not_a_server_error], additional_checks=[no_server_error]
+    )
+    SENT["auth " + case.operation.label] += 1
+    STATUSES[response.status_code] += 1
+    AUTH_STATUSES[response.status_code] += 1
+
+
 def test_every_operation_was_fuzzed():
     print(f"\nexamples per operation: {dict(SENT)}; total {sum(SENT.values())}; "
           f"statuses {dict(sorted(STATUSES.items()))}; "
           f"503 for the unloaded learned model: {dict(UNLOADED_MODEL_503)}; "
-          f"decodable predict answers: {dict(DECODABLE_OK)}")
+          f"decodable predict answers: {dict(DECODABLE_OK)}; "
+          f"auth-on statuses: {dict(sorted(AUTH_STATUSES.items()))}")
     labels = {result.ok().label for result in schema.get_all_operations()}
     assert labels and labels <= set(SENT), f"not fuzzed: {labels - set(SENT)}"
+    assert {f"auth {label}" for label in labels} <= set(SENT)
+    # The key was sent and accepted: the auth-on run reached the routes.
+    assert AUTH_STATUSES[200] >= 1 and AUTH_STATUSES[401] == 0, AUTH_STATUSES
     # The decodable run must reach the predictor and get answers validated.
     assert DECODABLE_OK["200"] >= 1
     server_errors = sum(n for status, n in STATUSES.items() if status >= 500)
