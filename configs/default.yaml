@@ -16,8 +16,8 @@ backbone:
 classifier: {hidden_widths: [64, 32], decision_threshold: 0.5}
 selection:
   num_samples: 64
-  local_widths: [64, 64]
-  head_widths: [128, 128]
+  local_widths: [64]
+  head_widths: [64]
   temperature: 0.033
   relaxation_base: 0.5
   relaxation_decay_steps: 1000
