@@ -18,7 +18,8 @@ def load_small_nets():
     """Import ``small_nets.py`` beside this file (tests are not a package in importlib mode)."""
     name = "_suction_grasp_tests_small_nets"
     if name not in sys.modules:
-        spec = importlib.util.spec_from_file_location(name, Path(__file__).with_name("small_nets.py"))
+        path = Path(__file__).with_name("small_nets.py")
+        spec = importlib.util.spec_from_file_location(name, path)
         module = importlib.util.module_from_spec(spec)
         sys.modules[name] = module
         spec.loader.exec_module(module)

@@ -46,7 +46,8 @@ def train_tiny_net(num_points: int, num_samples: int) -> TinyGraspNet:
     optimiser = torch.optim.Adam(net.parameters(), lr=TINY_LR)
     for _ in range(TINY_TRAIN_STEPS):
         points = torch.rand((4, num_points, 3), generator=generator) * 0.3
-        normals = nn.functional.normalize(torch.randn((4, num_points, 3), generator=generator), dim=-1)
+        normals = nn.functional.normalize(
+            torch.randn((4, num_points, 3), generator=generator), dim=-1)
         labels = (normals[..., 2] > np.cos(np.deg2rad(30.0))).float()
         scores, _, _ = net(points, normals)
         loss = nn.functional.binary_cross_entropy(scores, labels)

@@ -7,10 +7,10 @@ import pytest
 
 from service.geometry.camera import CameraIntrinsics
 from service.geometry.preprocess import preprocess
+from service.geometry.sampling import farthest_point_sampling
 from service.geometry.synthetic import box_and_cylinder_scene, look_at, render_depth
 from service.inference.manifest import load_bundle
 from service.policies.analytic import WARN_UP_FROM_PLANE
-from service.geometry.sampling import farthest_point_sampling
 from service.policies.learned import (
     FastPath,
     LearnedPolicy,
