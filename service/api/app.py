@@ -125,7 +125,7 @@ def create_app(
 
     # add_middleware wraps: the last one added is the outermost.
     app.add_middleware(BodyLimitMiddleware, max_body_bytes=settings.max_body_bytes,
-                       metrics=metrics)
+                       read_timeout_s=settings.request_timeout_s, metrics=metrics)
     if settings.auth_enabled:
         app.add_middleware(ApiKeyMiddleware, api_keys=api_keys,
                            protect_probes=settings.auth_health, metrics=metrics)

@@ -1,21 +1,28 @@
-"""Request body limit, enforced while the body is read.
+"""Request body limits, enforced while the body is read: size and time.
 
 A declared ``Content-Length`` over the limit is refused with 413 before a single body
 byte is read. A body without a length (chunked) or one that lies about it is counted as
 it arrives, and the first chunk past the limit aborts the read with 413, so at most
-``max_body_bytes`` plus one chunk is ever held in memory.
+``max_body_bytes`` plus one chunk is ever held in memory. A body still arriving when
+the request's deadline (``request_timeout_s`` from arrival) passes is refused with 408
+``request_timeout``, so a slow upload cannot hold a connection and its buffer forever.
 """
 
 from __future__ import annotations
 
+import time
+
+import anyio
 from starlette.datastructures import Headers
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
+from service.api.context import STATE_STARTED
 from service.api.errors import error_response, request_id_of
 from service.api.metrics import ServiceMetrics
-from service.errors import DecodeError, PayloadTooLargeError
+from service.errors import DecodeError, GraspServiceError, PayloadTooLargeError
 
 REJECT_REASON = "body_too_large"
+REJECT_REASON_SLOW = "body_timeout"
 
 
 #: The rest of an over-limit body is never read, so the connection cannot be reused.
@@ -28,13 +35,30 @@ class BodyTooLargeError(PayloadTooLargeError):
     headers = CLOSE_CONNECTION
 
 
-class BodyLimitMiddleware:
-    """Refuses request bodies larger than ``max_body_bytes`` with 413."""
+class BodyReadTimeoutError(GraspServiceError):
+    """The body had not arrived when the request's deadline passed (408)."""
 
-    def __init__(self, app: ASGIApp, *, max_body_bytes: int, metrics: ServiceMetrics) -> None:
+    code = "request_timeout"
+    status_code = 408
+    headers = CLOSE_CONNECTION
+
+
+class BodyLimitMiddleware:
+    """Refuses bodies over ``max_body_bytes`` (413) or slower than ``read_timeout_s``
+    from the request's arrival (408)."""
+
+    def __init__(self, app: ASGIApp, *, max_body_bytes: int, read_timeout_s: float,
+                 metrics: ServiceMetrics) -> None:
         self.app = app
         self.max_body_bytes = max_body_bytes
+        self.read_timeout_s = read_timeout_s
         self.metrics = metrics
+
+    def _too_slow(self) -> BodyReadTimeoutError:
+        self.metrics.reject(REJECT_REASON_SLOW)
+        return BodyReadTimeoutError(
+            f"the request body did not arrive within {self.read_timeout_s:g} s", field="body"
+        )
 
     def _too_large(self, size: str) -> BodyTooLargeError:
         return BodyTooLargeError(
@@ -68,10 +92,19 @@ class BodyLimitMiddleware:
 
         received = 0
         started = False
+        arrived = (scope.get("state") or {}).get(STATE_STARTED, time.monotonic())
+        read_deadline = arrived + self.read_timeout_s
 
         async def counting_receive() -> Message:
             nonlocal received
-            message = await receive()
+            remaining = read_deadline - time.monotonic()
+            if remaining <= 0.0:
+                raise self._too_slow()
+            try:
+                with anyio.fail_after(remaining):
+                    message = await receive()
+            except TimeoutError:
+                raise self._too_slow() from None
             if message["type"] == "http.request":
                 received += len(message.get("body", b""))
                 if received > self.max_body_bytes:
@@ -87,8 +120,8 @@ class BodyLimitMiddleware:
 
         try:
             await self.app(scope, counting_receive, tracking_send)
-        except BodyTooLargeError as exc:
+        except (BodyTooLargeError, BodyReadTimeoutError) as exc:
             if started:
                 raise
-            await error_response(413, exc.code, exc.message, request_id,
+            await error_response(exc.status_code, exc.code, exc.message, request_id,
                                  headers=CLOSE_CONNECTION)(scope, receive, send)

@@ -46,6 +46,7 @@ _ERROR_RESPONSES: dict[int | str, dict[str, Any]] = {
     for status, description in (
         (400, "Undecodable image or base64."),
         (401, "Missing or invalid API key (when authentication is on)."),
+        (408, "The body did not arrive within the request deadline."),
         (413, "Body or image over the configured limits."),
         (415, "Content type is neither JSON nor multipart/form-data."),
         (422, "Invalid field; the message names it."),

@@ -80,6 +80,26 @@ def test_streamed_body_over_limit_is_413_after_reading_at_most_the_limit() -> No
     assert consumed * len(chunk) <= limit + len(chunk)
 
 
+def test_body_slower_than_the_deadline_is_408() -> None:
+    chunks = 0
+
+    async def slow_receive() -> dict:
+        nonlocal chunks
+        chunks += 1
+        await anyio.sleep(0.05)
+        return {"type": "http.request", "body": b" ", "more_body": True}
+
+    app = create_app(Settings(request_timeout_s=0.2))
+    started = time.monotonic()
+    status, headers, body = _asgi_post(app, [(b"content-type", b"application/json")],
+                                       slow_receive)
+    assert status == 408
+    assert b'"request_timeout"' in body and b"within 0.2 s" in body
+    assert headers["connection"] == "close"
+    assert time.monotonic() - started < 2.0
+    assert chunks < 10
+
+
 def test_malformed_content_length_is_400() -> None:
     app = create_app(Settings())
 
