@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from model_export import metrics as M
+from model_export import metrics as mx
 from model_export.config import TrainConfig
 from model_export.nets.grasp_net import GraspTrainModule
 from model_export.train_data import SceneSource, collate, draw_candidates, positive_threshold
@@ -49,7 +49,7 @@ SINGLE_POINT_EVAL_SEED = 12345
 class MethodAccumulator:
     """Per-scene metric values of one method, reduced by ``summary``."""
 
-    counts: M.ClassificationCounts = field(default_factory=M.ClassificationCounts)
+    counts: mx.ClassificationCounts = field(default_factory=mx.ClassificationCounts)
     per_scene: dict[str, list[float]] = field(default_factory=dict)
 
     def add(self, **values: float) -> None:
@@ -61,7 +61,7 @@ class MethodAccumulator:
         if self.counts.total:
             out.update(self.counts.as_dict())
         for key, values in self.per_scene.items():
-            out[key] = M.nanmean(values)
+            out[key] = mx.nanmean(values)
         out["scenes"] = float(max((len(v) for v in self.per_scene.values()), default=0))
         return out
 
@@ -79,9 +79,9 @@ def _ranking_metrics(acc: MethodAccumulator, points: np.ndarray, ranked: np.ndar
                      quality: np.ndarray, labels: np.ndarray) -> None:
     if not labels.any():
         return
-    values = {f"top{k}_distance_m": M.top_k_distance(points, ranked, quality, k) for k in TOP_K}
-    values["pick_success_top1"] = M.pick_success(ranked, labels, 1)
-    values[f"pick_success_any_of_{FALLBACK_ATTEMPTS}"] = M.pick_success(ranked, labels,
+    values = {f"top{k}_distance_m": mx.top_k_distance(points, ranked, quality, k) for k in TOP_K}
+    values["pick_success_top1"] = mx.pick_success(ranked, labels, 1)
+    values[f"pick_success_any_of_{FALLBACK_ATTEMPTS}"] = mx.pick_success(ranked, labels,
                                                                         FALLBACK_ATTEMPTS)
     acc.add(**values)
 
@@ -90,10 +90,10 @@ def _sample_metrics(acc: MethodAccumulator, points: np.ndarray, samples: np.ndar
                     sample_scores: np.ndarray, quality: np.ndarray, labels: np.ndarray) -> None:
     if not labels.any():
         return
-    acc.add(coverage=M.coverage(points, samples, labels),
-            unique=M.unique_fraction(samples),
+    acc.add(coverage=mx.coverage(points, samples, labels),
+            unique=mx.unique_fraction(samples),
             unique_count=float(len(np.unique(samples))),
-            mae_m=M.sample_mae_m(points, samples, labels),
+            mae_m=mx.sample_mae_m(points, samples, labels),
             score_mae=float(np.mean(np.abs(sample_scores - quality[samples]))))
 
 
@@ -134,7 +134,7 @@ def evaluate_network(module: GraspTrainModule, cfg: TrainConfig, source: SceneSo
             s = scores[b]
             pr_scores.append(s)
             pr_labels.append(labels)
-            classifier.counts = classifier.counts + M.ClassificationCounts.from_predictions(
+            classifier.counts = classifier.counts + mx.ClassificationCounts.from_predictions(
                 s >= decision, labels)
             ranked = np.argsort(-s, kind="stable")
             _ranking_metrics(classifier, points, ranked, quality, labels)
@@ -142,9 +142,9 @@ def evaluate_network(module: GraspTrainModule, cfg: TrainConfig, source: SceneSo
             _sample_metrics(classifier, points, ranked[:m], s[ranked[:m]], quality, labels)
             if module.net.sampler is not None:
                 picks, pick_scores = samples[b], sample_scores[b]
-                sampler_acc.counts = sampler_acc.counts + M.ClassificationCounts.from_predictions(
+                sampler_acc.counts = sampler_acc.counts + mx.ClassificationCounts.from_predictions(
                     pick_scores >= decision, labels[picks])
-                _ranking_metrics(sampler_acc, points, M.rank_by_score(picks, pick_scores),
+                _ranking_metrics(sampler_acc, points, mx.rank_by_score(picks, pick_scores),
                                  quality, labels)
                 _sample_metrics(sampler_acc, points, picks, pick_scores, quality, labels)
                 sampler_scenes.append((points, picks, labels))
@@ -154,7 +154,7 @@ def evaluate_network(module: GraspTrainModule, cfg: TrainConfig, source: SceneSo
             cands_t = torch.from_numpy(cands)
             logits = module.single_point(batch.points, batch.normals, cands_t).numpy()
             truth = np.take_along_axis(batch.labels.numpy(), cands, axis=1)
-            single.counts = single.counts + M.ClassificationCounts.from_predictions(
+            single.counts = single.counts + mx.ClassificationCounts.from_predictions(
                 logits >= 0.0, truth)
             for _ in range(len(scenes)):
                 single.add(candidates=float(cands.shape[1]))
@@ -169,16 +169,17 @@ def equal_unique_rows(results: dict[str, NetworkResult]) -> dict[str, dict[str, 
     samplers = {name: r for name, r in results.items() if r.sampler is not None}
     if len(samplers) < 2:
         return {}
-    unique_counts = [r.sampler.summary().get("unique_count", float("nan")) for r in samplers.values()]
+    unique_counts = [r.sampler.summary().get("unique_count", float("nan"))
+                     for r in samplers.values()]
     u = max(1, int(np.floor(np.nanmin(unique_counts))))
     rows = {}
     for name, r in samplers.items():
         acc = MethodAccumulator()
         for points, picks, labels in r.sampler_scenes:
-            cut = M.first_unique(picks, u)
+            cut = mx.first_unique(picks, u)
             if labels.any():
-                acc.add(coverage=M.coverage(points, cut, labels),
-                        mae_m=M.sample_mae_m(points, cut, labels),
+                acc.add(coverage=mx.coverage(points, cut, labels),
+                        mae_m=mx.sample_mae_m(points, cut, labels),
                         unique_count=float(len(cut)))
         rows[f"{name}/sampler@{u}"] = acc.summary()
     return rows
@@ -234,7 +235,7 @@ def analytic_baseline(source: SceneSource, max_scenes: int = 0) -> dict[str, flo
         if len(cands.indices) == 0:
             acc.add(pick_success_top1=0.0, **{f"pick_success_any_of_{FALLBACK_ATTEMPTS}": 0.0})
             continue
-        ranked = M.rank_by_score(np.asarray(cands.indices), np.asarray(cands.scores))
+        ranked = mx.rank_by_score(np.asarray(cands.indices), np.asarray(cands.scores))
         _ranking_metrics(acc, points, ranked, quality, labels)
         acc.add(candidates=float(len(ranked)))
     return acc.summary()
@@ -242,7 +243,7 @@ def analytic_baseline(source: SceneSource, max_scenes: int = 0) -> dict[str, flo
 
 def network_rows(name: str, result: NetworkResult) -> dict[str, dict[str, float]]:
     rows = {f"{name}/classifier": result.classifier.summary()}
-    _, _, ap = M.precision_recall_curve(result.pr_scores, result.pr_labels)
+    _, _, ap = mx.precision_recall_curve(result.pr_scores, result.pr_labels)
     rows[f"{name}/classifier"]["average_precision"] = ap
     if result.sampler is not None:
         rows[f"{name}/sampler"] = result.sampler.summary()
@@ -278,7 +279,7 @@ def evaluate_checkpoints(checkpoints: Sequence[str | Path], data_root: str | Non
                          analytic: bool = True) -> dict[str, Any]:
     """Evaluate checkpoints on one split; write ``evaluation.json``, ``report.md`` and
     plots into ``out_dir`` and each model's own ``evaluation.json`` beside its checkpoint."""
-    from model_export.plots import plot_precision_recall, plot_bars
+    from model_export.plots import plot_bars, plot_precision_recall
     from model_export.train_data import open_source
 
     out_dir = Path(out_dir)
@@ -306,7 +307,7 @@ def evaluate_checkpoints(checkpoints: Sequence[str | Path], data_root: str | Non
     report = {"split": split, "checkpoints": [str(Path(c).name) for c in checkpoints],
               "rows": rows}
     (out_dir / "evaluation.json").write_text(json.dumps(report, indent=2) + "\n")
-    curves = {name: M.precision_recall_curve(r.pr_scores, r.pr_labels)[:2]
+    curves = {name: mx.precision_recall_curve(r.pr_scores, r.pr_labels)[:2]
               for name, r in results.items()}
     plot_precision_recall(curves, out_dir / "precision_recall.png")
     plot_bars(rows, ("pick_success_top1", f"pick_success_any_of_{FALLBACK_ATTEMPTS}"),

@@ -11,7 +11,7 @@ gradient, and one scene whose points are 20 cm off cannot swamp the batch.
 from __future__ import annotations
 
 import torch
-import torch.nn.functional as F
+from torch.nn import functional
 from torch import Tensor
 
 from model_export.config import LossConfig, TrainConfig
@@ -39,7 +39,7 @@ def best_point_mask(quality: Tensor) -> Tensor:
 def classification_loss(logits: Tensor, labels: Tensor, positive_weight: float) -> Tensor:
     """Cross-entropy (eq. 6.4) over every point; logits (B, N, 2), labels (B, N) bool."""
     weight = torch.tensor([1.0, positive_weight], dtype=logits.dtype, device=logits.device)
-    return F.cross_entropy(logits.reshape(-1, 2), labels.reshape(-1).long(), weight=weight)
+    return functional.cross_entropy(logits.reshape(-1, 2), labels.reshape(-1).long(), weight=weight)
 
 
 def masked_min_sq_distance(queries: Tensor, points: Tensor, mask: Tensor) -> Tensor:
@@ -131,7 +131,7 @@ def simplification_loss(generated: Tensor, reference: Tensor, mask: Tensor,
 
 def single_point_loss(logits: Tensor, labels: Tensor) -> Tensor:
     """Cross-entropy (eq. 6.4) of the single-point scorer; logits, labels (B, C)."""
-    return F.binary_cross_entropy_with_logits(logits, labels.to(logits.dtype))
+    return functional.binary_cross_entropy_with_logits(logits, labels.to(logits.dtype))
 
 
 def total_loss(outputs: TrainOutputs, quality: Tensor, labels: Tensor, cfg: TrainConfig,
@@ -171,7 +171,8 @@ def total_loss(outputs: TrainOutputs, quality: Tensor, labels: Tensor, cfg: Trai
             loss = loss + w.sampling_weight * terms["sampling"]
     if outputs.generated_xyz is not None:
         assert outputs.projection_t2 is not None
-        reference = labels if cfg.chamfer.chamfer_reference == "positives" else torch.ones_like(labels)
+        positives_only = cfg.chamfer.chamfer_reference == "positives"
+        reference = labels if positives_only else torch.ones_like(labels)
         terms["simplification"] = simplification_loss(outputs.generated_xyz, xyz, reference,
                                                       w.distance_scale_m)
         terms["projection"] = outputs.projection_t2

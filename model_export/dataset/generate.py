@@ -104,7 +104,9 @@ class SceneGenerator:
             if record is not None:
                 return record
             logger.debug("scene %d attempt %d rejected: %s", index, attempt, last_error)
-        raise RuntimeError(f"scene {index}: no usable view in {MAX_ATTEMPTS} attempts ({last_error})")
+        raise RuntimeError(
+            f"scene {index}: no usable view in {MAX_ATTEMPTS} attempts ({last_error})"
+        )
 
     def _attempt(self, index, attempt, split_name, pool, rng):
         cfg = self.config

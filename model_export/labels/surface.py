@@ -159,7 +159,9 @@ class LocalSurface:
         self.samples = samples
         self._pooled: SurfaceIndex | None = None
 
-    def neighbourhoods(self, centres_m: np.ndarray, radius_m: float) -> tuple[np.ndarray, np.ndarray]:
+    def neighbourhoods(
+        self, centres_m: np.ndarray, radius_m: float
+    ) -> tuple[np.ndarray, np.ndarray]:
         centres = np.asarray(centres_m, np.float64).reshape(-1, 3)
         s = self.samples
         if centres.shape != s.contacts_m.shape or not np.array_equal(centres, s.contacts_m):

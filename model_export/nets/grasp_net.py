@@ -91,7 +91,8 @@ class GraspTrainModule(nn.Module):
     def __init__(self, cfg: TrainConfig) -> None:
         super().__init__()
         self.net = GraspNet.from_config(cfg)
-        self.single_point = SinglePointScorer(cfg.single_point) if cfg.single_point.enabled else None
+        self.single_point = (SinglePointScorer(cfg.single_point) if cfg.single_point.enabled
+                             else None)
 
     def forward(self, points: Tensor, normals: Tensor, selection_noise: Tensor | None = None,
                 candidates: Tensor | None = None) -> TrainOutputs:

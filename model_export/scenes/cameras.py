@@ -76,7 +76,9 @@ SENSOR_PRESETS: tuple[SensorPreset, ...] = (
 )
 
 
-def look_at_camera(eye_base_m: np.ndarray, target_base_m: np.ndarray, roll_rad: float) -> np.ndarray:
+def look_at_camera(
+    eye_base_m: np.ndarray, target_base_m: np.ndarray, roll_rad: float
+) -> np.ndarray:
     """``T_base_cam`` (4, 4) float64 of a camera at ``eye`` whose optical axis hits ``target``.
 
     Image "up" (-y) points as much as possible toward base +z (or, looking straight down,
@@ -110,7 +112,11 @@ def random_camera_pose(
     elevation = np.deg2rad(rng.uniform(*elevation_range_deg))
     azimuth = rng.uniform(0.0, 2 * np.pi)
     direction = np.array(
-        [np.cos(elevation) * np.cos(azimuth), np.cos(elevation) * np.sin(azimuth), np.sin(elevation)]
+        [
+            np.cos(elevation) * np.cos(azimuth),
+            np.cos(elevation) * np.sin(azimuth),
+            np.sin(elevation),
+        ]
     )
     roll = np.deg2rad(rng.uniform(*CAMERA_ROLL_RANGE_DEG))
     if elevation > np.deg2rad(85.0):

@@ -301,7 +301,9 @@ def make_scene(
     if kind == "clutter" and catalog.has_bin and rng.random() < BIN_FRACTION:
         support = "bin"
     table_z = rng.uniform(*TABLE_HEIGHT_RANGE_M)
-    centre_xy = np.array([rng.uniform(*SCENE_CENTRE_X_RANGE_M), rng.uniform(*SCENE_CENTRE_Y_RANGE_M)])
+    centre_xy = np.array(
+        [rng.uniform(*SCENE_CENTRE_X_RANGE_M), rng.uniform(*SCENE_CENTRE_Y_RANGE_M)]
+    )
     supports = [table_mesh(centre_xy, table_z)]
     if kind == "single":
         object_ids = [pool[int(rng.integers(len(pool)))]]

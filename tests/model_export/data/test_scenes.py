@@ -81,7 +81,8 @@ def test_every_dropped_object_touches_the_table_or_another_object(catalog_and_po
         gap = pts[:, 2].min() - scene.support_top_z_m
         for other in scene.objects:
             if other is not obj:
-                gap = min(gap, float(_distance(other.vertices_base_m, other.asset.faces, pts).min()))
+                d = _distance(other.vertices_base_m, other.asset.faces, pts)
+                gap = min(gap, float(d.min()))
         assert gap < CONTACT_TOL_M, obj.asset.object_id
 
 
@@ -107,3 +108,31 @@ def test_camera_distance_and_elevation_within_range():
         down = -R[:, 2][2]
         elevation = np.rad2deg(np.arcsin(np.clip(down, -1, 1)))
         assert CAMERA_ELEVATION_RANGE_DEG[0] - 1e-6 <= elevation <= 90.0
+
+
+@pytest.mark.realdata
+def test_bin_scene_with_real_meshes_renders_and_labels(mesh_dir):
+    from model_export.dataset.generate import SceneGenerator, SynthConfig
+    from model_export.objects.meshes import available_real_meshes
+    from service.geometry.preprocess import PreprocessParams
+
+    catalog = ObjectCatalog(mesh_dir=mesh_dir)
+    split = build_object_split(available_real_meshes(mesh_dir), catalog_seed=catalog.catalog_seed)
+    pool = [o for o in split.pool("train") if "/" in o]
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        scene = make_scene("b", "clutter", pool, catalog, rng)
+        if scene.support == "bin":
+            break
+    assert scene.support == "bin" and len(scene.supports) == 2
+    bin_vertices = scene.supports[1][0]
+    lo, hi = bin_vertices.min(axis=0), bin_vertices.max(axis=0)
+    for obj in scene.objects:
+        centre = obj.com_base_m
+        assert np.all(centre[:2] > lo[:2]) and np.all(centre[:2] < hi[:2])
+        assert obj.vertices_base_m[:, 2].min() > scene.support_top_z_m  # on the bin floor
+    cfg = SynthConfig(seed=0, num_points=256, image_width=160,
+                      preprocess=PreprocessParams(num_points=256))
+    record = SceneGenerator(cfg, split, catalog).generate(0)
+    record.validate()
+    assert all(o in split.pool("train") for o in record.object_ids)
