@@ -227,6 +227,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--plain", action="store_true",
                         help="also time the learned policy without its fast path (Open3D "
                         "normals of every point, plain FPS loop)")
+    parser.add_argument("--stride", type=int, default=None,
+                        help="also time the learned policy with this pixel stride (a "
+                        "departure from the training preprocessing)")
     parser.add_argument("--json", type=Path, default=None, help="also write the figures here")
     args = parser.parse_args(argv)
 
@@ -251,6 +254,10 @@ def main(argv: list[str] | None = None) -> int:
               f"{WIDTH}x{HEIGHT}, onnxruntime threads {args.threads}")
         columns = {"learned": time_predictor(predictor, "learned", data, args.repeats),
                    "analytic": time_predictor(predictor, "analytic", data, args.repeats)}
+        if args.stride is not None:
+            strided = LearnedPolicy(bundle, FastPath(pixel_stride=args.stride))
+            columns[f"stride{args.stride}"] = time_predictor(
+                Predictor({"learned": strided}, "learned"), "learned", data, args.repeats)
         if args.plain:
             plain = LearnedPolicy(bundle, FastPath(lazy_normals=False, bucket_fps=False))
             columns["plain"] = time_predictor(Predictor({"learned": plain}, "learned"),

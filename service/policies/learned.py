@@ -144,10 +144,16 @@ class FastPath:
     the same voxelised cloud: the PCA of the same neighbours, so the same normals as
     Open3D's estimate over every point (measured within 0.03 degrees), at a fraction of
     the cost. ``bucket_fps``: ``fast_fps_order`` instead of the plain greedy loop.
+
+    ``pixel_stride`` is the one knob that does NOT reproduce the training input: when
+    set, every k-th pixel is back-projected instead of the manifest's stride, which
+    thins the cloud the voxel grid sees (a 5 mm voxel at 0.6 m spans about 5 pixels,
+    so most voxels keep a point). Off (None) unless an operator trades fidelity for time.
     """
 
     lazy_normals: bool = True
     bucket_fps: bool = True
+    pixel_stride: int | None = None
 
 
 class LearnedPolicy:
@@ -169,10 +175,12 @@ class LearnedPolicy:
         self.training_preprocess = PreprocessParams.from_dict(manifest.preprocess)
         self.lazy_normals = (self.fast_path.lazy_normals
                              and self.training_preprocess.normal_method == NORMALS_FULL_CLOUD)
-        self.preprocess_params = (
-            replace(self.training_preprocess, normal_method=NORMALS_DEFERRED)
-            if self.lazy_normals else self.training_preprocess
-        )
+        serving = self.training_preprocess
+        if self.lazy_normals:
+            serving = replace(serving, normal_method=NORMALS_DEFERRED)
+        if self.fast_path.pixel_stride is not None:
+            serving = replace(serving, pixel_stride=self.fast_path.pixel_stride)
+        self.preprocess_params = serving
         self.num_points = manifest.num_points
         self.cup_radius_m = manifest.cup_radius_m
         self.positive_threshold = manifest.positive_threshold

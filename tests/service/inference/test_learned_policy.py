@@ -153,3 +153,12 @@ def test_camera_frame_cloud_is_turned_upright_before_the_network(policy, bundle_
     # and the plane fit's small tilt: most of the picks agree.
     shared = np.intersect1d(from_camera.indices, from_base.indices).size
     assert shared >= 0.5 * min(from_camera.indices.size, from_base.indices.size)
+
+
+def test_pixel_stride_override_is_the_only_departure_from_training(bundle_dir):
+    policy = LearnedPolicy(load_bundle(bundle_dir), FastPath(pixel_stride=2))
+    params = policy.preprocess_params
+    assert params.pixel_stride == 2 and policy.training_preprocess.pixel_stride == 1
+    from dataclasses import replace
+
+    assert replace(params, pixel_stride=1, normal_method="open3d") == policy.training_preprocess
