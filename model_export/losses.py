@@ -11,8 +11,8 @@ gradient, and one scene whose points are 20 cm off cannot swamp the batch.
 from __future__ import annotations
 
 import torch
-from torch.nn import functional
 from torch import Tensor
+from torch.nn import functional
 
 from model_export.config import LossConfig, TrainConfig
 from model_export.nets.classifier import positive_probability

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from model_export import metrics as M
+from model_export import metrics as mx
 from model_export.losses import (
     best_point_mask,
     robust_sq,
@@ -25,52 +25,52 @@ LABELS = QUALITY >= 0.5
 def test_classification_counts_and_ratios():
     pred = np.array([1, 1, 0, 0, 1, 0], bool)
     true = np.array([1, 0, 1, 0, 1, 0], bool)
-    c = M.ClassificationCounts.from_predictions(pred, true)
+    c = mx.ClassificationCounts.from_predictions(pred, true)
     assert (c.tp, c.fp, c.fn, c.tn) == (2, 1, 1, 2)
     assert c.accuracy == pytest.approx(4 / 6)
     assert c.precision == pytest.approx(2 / 3) and c.recall == pytest.approx(2 / 3)
     assert c.f1 == pytest.approx(2 / 3)
-    assert M.ClassificationCounts().f1 == 0.0  # no positives predicted or present
+    assert mx.ClassificationCounts().f1 == 0.0  # no positives predicted or present
 
 
 def test_top_k_distance_is_the_closest_of_the_first_k():
     ranked = np.array([4, 1, 2, 0, 3])
-    assert M.top_k_distance(LINE, ranked, QUALITY, 1) == pytest.approx(0.02)
-    assert M.top_k_distance(LINE, ranked, QUALITY, 3) == pytest.approx(0.0)
+    assert mx.top_k_distance(LINE, ranked, QUALITY, 1) == pytest.approx(0.02)
+    assert mx.top_k_distance(LINE, ranked, QUALITY, 3) == pytest.approx(0.0)
 
 
 def test_best_point_ties_all_count():
-    assert M.best_point_mask(np.array([0.2, 1.0, 1.0])).tolist() == [False, True, True]
-    assert not M.best_point_mask(np.zeros(3)).any()
+    assert mx.best_point_mask(np.array([0.2, 1.0, 1.0])).tolist() == [False, True, True]
+    assert not mx.best_point_mask(np.zeros(3)).any()
 
 
 def test_coverage_unique_and_mae():
     samples = np.array([0, 0, 4, 2])  # positives are points 1 and 2
     # distances to nearest positive: 1, 1, 2, 0 cm -> within 2.5 cm: all four
-    assert M.coverage(LINE, samples, LABELS) == 1.0
-    assert M.coverage(LINE, samples, LABELS, radius_m=0.015) == pytest.approx(3 / 4)
-    assert M.unique_fraction(samples) == pytest.approx(3 / 4)
-    assert M.sample_mae_m(LINE, samples, LABELS) == pytest.approx(0.01)
-    assert math.isnan(M.coverage(LINE, samples, np.zeros(5, bool)))
+    assert mx.coverage(LINE, samples, LABELS) == 1.0
+    assert mx.coverage(LINE, samples, LABELS, radius_m=0.015) == pytest.approx(3 / 4)
+    assert mx.unique_fraction(samples) == pytest.approx(3 / 4)
+    assert mx.sample_mae_m(LINE, samples, LABELS) == pytest.approx(0.01)
+    assert math.isnan(mx.coverage(LINE, samples, np.zeros(5, bool)))
 
 
 def test_first_unique_keeps_order_and_rank_by_score_dedupes():
-    assert M.first_unique(np.array([3, 1, 3, 2, 1])).tolist() == [3, 1, 2]
-    assert M.first_unique(np.array([3, 1, 3, 2, 1]), 2).tolist() == [3, 1]
-    ranked = M.rank_by_score(np.array([0, 2, 0, 3]), np.array([0.1, 0.9, 0.8, 0.5]))
+    assert mx.first_unique(np.array([3, 1, 3, 2, 1])).tolist() == [3, 1, 2]
+    assert mx.first_unique(np.array([3, 1, 3, 2, 1]), 2).tolist() == [3, 1]
+    ranked = mx.rank_by_score(np.array([0, 2, 0, 3]), np.array([0.1, 0.9, 0.8, 0.5]))
     assert ranked.tolist() == [2, 0, 3]
 
 
 def test_pick_success_counts_distinct_attempts():
-    assert M.pick_success(np.array([0, 4, 1]), LABELS, 1) == 0.0
-    assert M.pick_success(np.array([0, 4, 1]), LABELS, 3) == 1.0
-    assert M.pick_success(np.array([0, 0, 0, 1]), LABELS, 2) == 1.0  # repeats skipped
+    assert mx.pick_success(np.array([0, 4, 1]), LABELS, 1) == 0.0
+    assert mx.pick_success(np.array([0, 4, 1]), LABELS, 3) == 1.0
+    assert mx.pick_success(np.array([0, 0, 0, 1]), LABELS, 2) == 1.0  # repeats skipped
 
 
 def test_precision_recall_curve_and_average_precision():
     scores = np.array([0.9, 0.8, 0.7, 0.6])
     labels = np.array([1, 0, 1, 0], bool)
-    precision, recall, ap = M.precision_recall_curve(scores, labels)
+    precision, recall, ap = mx.precision_recall_curve(scores, labels)
     np.testing.assert_allclose(precision, [1.0, 0.5, 2 / 3, 0.5])
     np.testing.assert_allclose(recall, [0.5, 0.5, 1.0, 1.0])
     assert ap == pytest.approx(0.5 * 1.0 + 0.5 * 2 / 3)
