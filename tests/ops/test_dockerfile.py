@@ -15,6 +15,7 @@ import shutil
 import struct
 import subprocess
 import sys
+import tomllib
 from pathlib import Path
 
 import pytest
@@ -357,6 +358,23 @@ def test_every_copied_source_exists_and_reaches_the_build_context(
                     if "__pycache__" in relative or relative.endswith(".pyc"):
                         continue
                     assert not _dockerignored(relative, dockerignore), relative
+
+
+def test_bundled_model_files_travel_with_a_non_editable_install(repo_root):
+    # The image installs the package (not editable), so a file of the bundled model
+    # reaches it only if pyproject's package-data patterns match it.
+    models = repo_root / "service" / "models"
+    files = [p for p in models.rglob("*") if p.is_file() and p.suffix not in (".py", ".pyc")
+             and "__pycache__" not in p.parts] if models.is_dir() else []
+    if not files:
+        pytest.skip("this checkout has no bundled model files")
+    project = tomllib.loads((repo_root / "pyproject.toml").read_text(encoding="utf-8"))
+    patterns = [pattern for patterns in project["tool"]["setuptools"]["package-data"].values()
+                for pattern in patterns]
+    for file in files:
+        assert any(fnmatch.fnmatch(file.name, pattern) for pattern in patterns), (
+            f"{file.relative_to(repo_root)} is not package data: the image would lack it"
+        )
 
 
 @pytest.mark.parametrize(

@@ -102,18 +102,36 @@ def test_burst_beyond_capacity_is_shed_with_clean_503s(burst):
     assert burst.unavailable >= BURST - (MAX_INFLIGHT + MAX_QUEUE) - MAX_INFLIGHT
 
 
-def test_healthz_stays_fast_while_saturated(load_benchmark, server, body, burst):
-    with concurrent.futures.ThreadPoolExecutor(max_workers=1) as pool:
-        flood = pool.submit(load_benchmark.run_burst, server.url, body, BURST)
-        time.sleep(0.2)  # let the burst fill every slot and the queue
-        with httpx.Client(base_url=server.url, timeout=10.0, trust_env=False) as client:
+def _metric(text: str, name: str, labels: str = "") -> float:
+    """Value of one sample of the Prometheus text ``text`` (0 when absent)."""
+    prefix = f"{name}{{{labels}}} " if labels else f"{name} "
+    for line in text.splitlines():
+        if line.startswith(prefix):
+            return float(line.split()[-1])
+    return 0.0
+
+
+def test_saturation_is_bounded_and_healthz_stays_fast(load_benchmark, server, body, burst):
+    overloaded = ("suction_grasp_rejected_requests_total", 'reason="overloaded"')
+    with httpx.Client(base_url=server.url, timeout=10.0, trust_env=False) as client:
+        before = _metric(client.get("/metrics").text, *overloaded)
+        with concurrent.futures.ThreadPoolExecutor(max_workers=1) as pool:
+            flood = pool.submit(load_benchmark.run_burst, server.url, body, BURST)
+            time.sleep(0.2)  # let the burst fill every slot and the queue
             start = time.perf_counter()
-            response = client.get("/healthz")
-            elapsed_s = time.perf_counter() - start
-        flooded = flood.result()
-    assert response.status_code == 200
-    assert elapsed_s < HEALTHZ_BUDGET_S
+            health = client.get("/healthz")
+            health_s = time.perf_counter() - start
+            during = client.get("/metrics").text
+            flooded = flood.result()
+        after = _metric(client.get("/metrics").text, *overloaded)
+    assert health.status_code == 200
+    assert health_s < HEALTHZ_BUDGET_S
     _assert_clean(flooded)
+    # The server's own accounting: never more running or waiting than configured, and
+    # every 503 the clients saw counted as load shed.
+    assert _metric(during, "suction_grasp_inferences_in_flight") <= MAX_INFLIGHT
+    assert _metric(during, "suction_grasp_inferences_queued") <= MAX_QUEUE
+    assert after - before == flooded.unavailable > 0
 
 
 def test_server_still_answers_after_the_load(load_benchmark, server, body, burst):

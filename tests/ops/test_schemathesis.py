@@ -1,8 +1,9 @@
 """Property-based fuzzing of the HTTP API against its own OpenAPI document.
 
 Schemathesis reads ``/openapi.json`` from the real app (in process, through ASGI, with
-the lifespan run, the real analytic policy loaded) and generates requests for every
-operation: schema-valid ones and, in its coverage phase, boundary and invalid ones.
+the lifespan run, the real analytic policy and the bundled learned model loaded) and
+generates requests for every operation: schema-valid ones and, in its coverage phase,
+boundary and invalid ones.
 Every response is checked for server errors and against the document (status codes,
 content types, headers, response schemas). Bounded: ``MAX_EXAMPLES`` fuzzed examples
 per operation, plus the coverage phase's deterministic cases, counted below.
@@ -30,6 +31,7 @@ from PIL import Image  # noqa: E402
 from schemathesis.checks import not_a_server_error  # noqa: E402
 from schemathesis.config import SchemathesisConfig  # noqa: E402
 
+from service.models import bundled_model_dir  # noqa: E402
 from service.settings import Settings  # noqa: E402
 
 pytestmark = [
@@ -48,8 +50,9 @@ SEED = int(os.environ.get("SUCTION_GRASP_FUZZ_SEED", "20261214"))
 #: intrinsics (400, 422), nor the configured size limits (413).
 SEMANTIC_REJECTIONS = ["400", "413", "422"]
 
-#: Where a learned model to fuzz with may be named (an export bundle directory).
-MODEL_DIR = os.environ.get("SUCTION_GRASP_FUZZ_MODEL_DIR") or None
+#: The learned model to fuzz with: SUCTION_GRASP_FUZZ_MODEL_DIR, else the bundled
+#: default model when this checkout has one (what the image serves), else none.
+MODEL_DIR = os.environ.get("SUCTION_GRASP_FUZZ_MODEL_DIR") or bundled_model_dir()
 #: The one 503 a sequential fuzz may meet: the request asked for the learned policy
 #: and no learned model is loaded (API.md: "503 while no model is loaded").
 CODE_MODEL_UNAVAILABLE = "model_unavailable"
@@ -134,7 +137,7 @@ DECODABLE_CONFIG = SchemathesisConfig.from_dict(
 
 def _app():
     # Production limits, auth off (as on a lab bench); the real analytic policy, and
-    # the learned one when SUCTION_GRASP_FUZZ_MODEL_DIR names a bundle.
+    # the learned one when MODEL_DIR names a bundle.
     return app_module.create_app(
         Settings(auth_enabled=False, log_level="WARNING", model_dir=MODEL_DIR)
     )
