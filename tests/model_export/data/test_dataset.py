@@ -56,12 +56,13 @@ def test_other_seed_gives_other_scenes(dataset, tmp_path):
 
 
 @pytest.mark.slow
-def test_two_shards_make_the_unsharded_dataset(dataset, tmp_path):
+def test_two_shards_and_workers_make_the_unsharded_dataset(dataset, tmp_path):
     parts = tmp_path / "parts"
     run_synth(CONFIG, parts, mesh_dir=None, shard=(0, 2), progress=False)
     first = set(_hashes(parts))
     assert 0 < len(first) < len(_hashes(dataset))
-    run_synth(CONFIG, parts, mesh_dir=None, shard=(1, 2), progress=False)
+    # The second part through worker processes: the bytes must not depend on that either.
+    run_synth(CONFIG, parts, mesh_dir=None, shard=(1, 2), workers=2, progress=False)
     assert _hashes(parts) == _hashes(dataset)
     card = json.loads((parts / CARD_FILE).read_text())
     assert card["complete"] and card["num_scenes_present"] == CONFIG.num_scenes
