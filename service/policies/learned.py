@@ -250,7 +250,7 @@ class LearnedPolicy:
         picked = np.asarray(output.sample_indices, dtype=np.int64)
         rows, scores = unique_best(input_rows[picked], np.clip(output.sample_scores, 0.0, 1.0))
         # Normal of each candidate: the one it was given to the network with.
-        first_position = {int(r): k for k, r in reversed(list(enumerate(input_rows.tolist())))}
-        candidate_normals = normals_cam[[first_position[int(r)] for r in rows]]
-        return PolicyCandidates(rows, scores, int(np.unique(input_rows).size),
+        distinct_rows, first_position = np.unique(input_rows, return_index=True)
+        candidate_normals = normals_cam[first_position[np.searchsorted(distinct_rows, rows)]]
+        return PolicyCandidates(rows, scores, int(distinct_rows.size),
                                 normals_cam=candidate_normals, warnings=warnings)
