@@ -130,17 +130,21 @@ def check_image_shape(
 ) -> None:
     """Raise ``InvalidFieldError`` unless ``image`` is 2-D of shape (height, width)."""
     if image.ndim != 2:
-        raise InvalidFieldError(f"{what} image must be 2-D, got shape {image.shape}", field=what)
+        raise InvalidFieldError(f"{what} image must be 2-D, got shape {image.shape}",
+                                field="depth" if what == "depth" else what)
     height, width = image.shape
+    # A depth image that disagrees with the intrinsics names the intrinsics field; any
+    # other image (a mask) is the one at fault.
+    depth = what == "depth"
     if width != intrinsics.width:
         raise InvalidFieldError(
             f"{what} image is {width} pixels wide but intrinsics.width is {intrinsics.width}",
-            field="intrinsics.width",
+            field="intrinsics.width" if depth else what,
         )
     if height != intrinsics.height:
         raise InvalidFieldError(
             f"{what} image is {height} pixels high but intrinsics.height is {intrinsics.height}",
-            field="intrinsics.height",
+            field="intrinsics.height" if depth else what,
         )
 
 

@@ -297,7 +297,8 @@ class AnalyticPolicy:
     def _scene_points(self, cloud: Cloud) -> np.ndarray:
         """A strided sample of every valid reading of the frame (camera frame): the
         support plane is looked for in the whole view, not in the ROI / workspace."""
-        assert cloud.valid_mask is not None and cloud.intrinsics is not None
+        if cloud.valid_mask is None or cloud.intrinsics is None or cloud.depth_m is None:
+            raise ValueError("the analytic policy needs the cloud's depth image and intrinsics")
         k = self.params.support_pixel_stride
         sample = np.zeros_like(cloud.valid_mask)
         sample[::k, ::k] = cloud.valid_mask[::k, ::k]

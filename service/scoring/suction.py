@@ -300,9 +300,9 @@ def seal_scores(
     ring = in_window & (np.abs(rho - r) < band[owner])
     angle = np.arctan2(local[ring, 1], local[ring, 0])
     bin_idx = np.floor((angle + math.pi) / (2 * math.pi) * bins).astype(np.int64) % bins
-    heights = np.full(num * bins, -np.inf)
-    np.maximum.at(heights, owner[ring] * bins + bin_idx, zp[ring])
-    heights = heights.reshape(num, bins)
+    heights_flat = np.full(num * bins, -np.inf)
+    np.maximum.at(heights_flat, owner[ring] * bins + bin_idx, zp[ring])
+    heights = heights_flat.reshape(num, bins)
     heights[~np.isfinite(heights)] = np.nan
     heights, ring_ok = _fill_ring_gaps(heights, max_gap)
 

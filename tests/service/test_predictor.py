@@ -159,3 +159,42 @@ def test_a_policy_without_request_options_plugs_in_and_results_follow_the_extrin
             transform_directions(T_BASE_CAM, c.normal[None])[0], b.normal, atol=1e-5
         )
         np.testing.assert_array_equal(c.pixel_uv, b.pixel_uv)
+
+
+def test_one_shared_gather_scores_exactly_like_direct_queries() -> None:
+    from service.geometry.preprocess import preprocess
+    from service.policies.analytic import (
+        ANALYTIC_PREPROCESS,
+        GatheredSurface,
+        footprint_normals,
+        seal_query_radius,
+    )
+    from service.scoring.suction import DepthSurface, SuctionModelParams, seal_scores
+
+    cloud = preprocess(BOX_ONLY, INTR, np.eye(4), ANALYTIC_PREPROCESS)
+    surface = DepthSurface(cloud.depth_m, INTR, cloud.valid_mask)
+    contacts = cloud.points_cam_m[::97].astype(np.float64)
+    approaches = -footprint_normals(surface, contacts, 0.01)
+    params = SuctionModelParams()
+    radius = seal_query_radius(surface, contacts, 0.01, params)
+    shared = seal_scores(GatheredSurface(surface, contacts, radius), contacts, approaches)
+    direct = seal_scores(surface, contacts, approaches, 0.01, params)
+    np.testing.assert_array_equal(shared, direct)
+    assert (direct > 0.9).sum() > len(direct) / 2
+
+
+def test_centre_of_mass_is_the_middle_of_the_segment_across_gravity() -> None:
+    from service.policies.analytic import centres_of_mass
+    from service.scoring.suction import SurfaceIndex
+
+    # A 10 cm x 4 cm top face (z = 0.1) and a side face seen from -y; one segment.
+    x, y = np.meshgrid(np.arange(-0.05, 0.0501, 0.005), np.arange(-0.02, 0.0201, 0.005))
+    top = np.c_[x.ravel(), y.ravel(), np.full(x.size, 0.1)]
+    xs, zs = np.meshgrid(np.arange(-0.05, 0.0501, 0.005), np.arange(0.0, 0.1, 0.005))
+    side = np.c_[xs.ravel(), np.full(xs.size, -0.02), zs.ravel()]
+    index = SurfaceIndex(np.concatenate([top, side]))
+    labels = np.zeros(len(index), dtype=np.int64)
+    rows = np.array([0, len(top) // 2])  # a corner of the top face, and its middle
+    com = centres_of_mass(index, labels, rows, 0.5, np.array([0.0, 0.0, 1.0]))
+    np.testing.assert_allclose(com[:, :2], 0.0, atol=1e-9)  # not pulled toward the side face
+    assert 0.0 < com[0, 2] < 0.1

@@ -132,3 +132,9 @@ def test_from_schema_and_matrix_round_trip() -> None:
     intr = CameraIntrinsics.from_schema(wire)
     assert intr == INTR
     assert CameraIntrinsics.from_matrix(intr.K, 640, 480) == intr
+
+
+def test_a_mask_of_the_wrong_size_names_the_mask() -> None:
+    with pytest.raises(InvalidFieldError) as info:
+        backproject(np.ones((480, 640), np.float32), INTR, mask=np.ones((10, 10), bool))
+    assert info.value.field == "mask"
