@@ -34,12 +34,7 @@ from schemathesis.config import SchemathesisConfig  # noqa: E402
 from service.models import bundled_model_dir  # noqa: E402
 from service.settings import Settings  # noqa: E402
 
-pytestmark = [
-    pytest.mark.slow,
-    # Schemathesis 4 imports Starlette's TestClient module, which warns at import
-    # time that it wants httpx2; the fuzzing here uses schemathesis' own ASGI client.
-    pytest.mark.filterwarnings("ignore:.*httpx2.*:DeprecationWarning"),
-]
+pytestmark = pytest.mark.slow
 
 #: Fuzzed (Hypothesis) examples per operation.
 MAX_EXAMPLES = 40
