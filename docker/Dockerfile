@@ -76,7 +76,7 @@ ENV PATH=/opt/venv/bin:$PATH \
     PYTHONUNBUFFERED=1 \
     HOME=/tmp \
     TMPDIR=/tmp \
-    PORT=8000
+    HEALTHCHECK_PORT=8000
 
 WORKDIR /tmp
 USER 10001:10001
@@ -84,8 +84,9 @@ EXPOSE 8000
 
 # Liveness of the process (readiness, i.e. a verified model, is /readyz, probed by
 # the orchestrator). python:slim has no curl; the standard library does the probe.
+# Serving on another port (CMD's --port)? Set HEALTHCHECK_PORT to the same number.
 HEALTHCHECK --interval=15s --timeout=5s --start-period=60s --retries=3 \
-    CMD ["python", "-c", "import os, sys, urllib.request; url = 'http://127.0.0.1:%s/healthz' % os.environ.get('PORT', '8000'); sys.exit(0 if urllib.request.urlopen(url, timeout=4).status == 200 else 1)"]
+    CMD ["python", "-c", "import os, sys, urllib.request; url = 'http://127.0.0.1:%s/healthz' % os.environ.get('HEALTHCHECK_PORT', '8000'); sys.exit(0 if urllib.request.urlopen(url, timeout=4).status == 200 else 1)"]
 
 # uvicorn finishes in-flight requests on SIGTERM before it exits.
 STOPSIGNAL SIGTERM

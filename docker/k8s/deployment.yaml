@@ -6,8 +6,8 @@ metadata:
     app.kubernetes.io/name: suction-grasp
     app.kubernetes.io/component: grasp-service
 spec:
-  # The HorizontalPodAutoscaler (hpa.yaml) owns the replica count once applied.
-  replicas: 2
+  # No `replicas`: the HorizontalPodAutoscaler (hpa.yaml, minReplicas 2) owns the
+  # count, and a replica count here would reset it on every `kubectl apply`.
   revisionHistoryLimit: 5
   selector:
     matchLabels:

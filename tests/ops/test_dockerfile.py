@@ -248,7 +248,8 @@ def test_healthcheck_probes_healthz_on_the_served_port(stages, asgi_statuses):
     port = command[command.index("--port") + 1]
     env = " ".join(e.arguments for e in runtime.of("ENV"))
     # The probe reads the port from the environment, whose default must be the served one.
-    assert re.search(rf"\bPORT={port}\b", env), env
+    assert re.search(rf"\bHEALTHCHECK_PORT={port}\b", env), env
+    assert "HEALTHCHECK_PORT" in healthcheck.arguments
 
 
 def test_runtime_filesystem_can_be_read_only(stages):

@@ -87,7 +87,7 @@ def test_schema_validation_rejects_a_broken_deployment(deployment, breakage):
     if breakage == "misspelt field":
         container["livenesProbe"] = container.pop("livenessProbe")
     else:
-        broken["spec"]["replicas"] = "two"
+        broken["spec"]["revisionHistoryLimit"] = "five"
     with pytest.raises(kubernetes_validate.ValidationError):
         kubernetes_validate.validate(broken, KUBERNETES_VERSIONS[-1], strict=True)
 
@@ -151,6 +151,11 @@ def test_hpa_scales_the_deployment_on_cpu(manifests, deployment):
     (metric,) = spec["metrics"]
     assert metric["resource"]["name"] == "cpu"
     assert 0 < metric["resource"]["target"]["averageUtilization"] <= 100
+
+
+def test_deployment_leaves_the_replica_count_to_the_hpa(deployment):
+    # A count here would be re-applied over the autoscaler's on every `kubectl apply`.
+    assert "replicas" not in deployment["spec"]
 
 
 def test_image_name_is_the_one_kustomize_rewrites(repo_root, container):
