@@ -5,8 +5,10 @@ Physics-free settling: an object is given one of its quasi-static stable poses
 until it first touches the support or an object already placed. The contact is found by
 ray casting in both directions between dense surface samples of the falling object and
 of the scene below it, so objects rest on each other without interpenetration (up to
-the sample spacing, ``DROP_SAMPLE_SPACING_M``). Objects resting on others are not
-checked for toppling; their pose is the stable pose on a flat surface.
+the sample spacing, ``DROP_SAMPLE_SPACING_M``). An object that lands on another must
+pass the static stability test: its centre of mass over the convex hull of its contact
+points (``supported``); otherwise the drop is retried elsewhere. The pose itself stays the
+stable pose on a flat surface (no tilting onto the object below).
 """
 
 from __future__ import annotations
@@ -14,6 +16,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy.spatial import ConvexHull, QhullError
 
 from model_export.objects.asset import ObjectAsset
 from model_export.objects.catalog import ObjectCatalog
@@ -39,10 +42,14 @@ BIN_INTERIOR_FRACTION = 0.6
 DROP_SAMPLE_SPACING_M = 0.004
 #: Upper bound on drop samples per mesh (keeps big meshes cheap).
 MAX_DROP_SAMPLES = 6000
+#: Samples within this height of the first contact count as contacts (metres).
+SUPPORT_CONTACT_TOL_M = 0.002
+#: The centre of mass may overhang the contact hull by this much (metres).
+SUPPORT_MARGIN_M = 0.003
 #: Start height of a drop above everything already in the scene, metres.
 DROP_CLEARANCE_M = 0.05
 #: Tries per clutter object before giving up on it.
-PLACEMENT_TRIES = 4
+PLACEMENT_TRIES = 6
 #: Objects whose top ends up this high above the support are rejected (towers).
 MAX_STACK_HEIGHT_M = 0.40
 #: Workspace box margin around the objects (x, y), metres, drawn per scene.
@@ -196,28 +203,47 @@ class _Dropper:
 
     def __init__(self, supports: list[tuple[np.ndarray, np.ndarray]], rng: np.random.Generator):
         self.rng = rng
+        self.num_supports = len(supports)
         self.meshes = list(supports)
         self.samples = [
             sample_surface(v, f, DROP_SAMPLE_SPACING_M, MAX_DROP_SAMPLES, rng) for v, f in supports
         ]
 
     def drop(self, vertices_m: np.ndarray, faces: np.ndarray, local_samples: np.ndarray,
-             T_start: np.ndarray) -> float | None:
-        """How far (metres) the object at ``T_start`` falls before touching; None = never."""
+             T_start: np.ndarray) -> tuple[float, np.ndarray, bool] | None:
+        """Drop the object at ``T_start`` straight down.
+
+        Returns None if it never lands, else (fall distance in metres, (K, 2) xy of the
+        contact samples after the fall, whether every contact is on the first support
+        (the table or bin, where the stable pose alone guarantees it stays put)).
+        """
         R, t = T_start[:3, :3], T_start[:3, 3]
         verts = vertices_m @ R.T + t
         own = local_samples @ R.T + t
         down = np.tile([0.0, 0.0, -1.0], (len(own), 1))
         hits = Raycaster(self.meshes).cast(own, down)
-        fall = float(np.min(hits.t[hits.geometry != NO_HIT], initial=np.inf))
+        ok = hits.geometry != NO_HIT
+        fall = float(np.min(hits.t[ok], initial=np.inf))
         lo, hi = verts[:, :2].min(axis=0), verts[:, :2].max(axis=0)
         below = np.vstack(self.samples)
+        owner = np.concatenate([np.full(len(x), k) for k, x in enumerate(self.samples)])
         inside = np.all((below[:, :2] >= lo) & (below[:, :2] <= hi), axis=1)
+        up_t = np.full(len(below), np.inf)
         if np.any(inside):
             up = np.tile([0.0, 0.0, 1.0], (int(inside.sum()), 1))
             hits_up = Raycaster([(verts, faces)]).cast(below[inside], up)
-            fall = min(fall, float(np.min(hits_up.t[hits_up.geometry != NO_HIT], initial=np.inf)))
-        return None if not np.isfinite(fall) else fall
+            up_t[inside] = np.where(hits_up.geometry != NO_HIT, hits_up.t, np.inf)
+            fall = min(fall, float(up_t.min()))
+        if not np.isfinite(fall):
+            return None
+        near_own = ok & (hits.t <= fall + SUPPORT_CONTACT_TOL_M)
+        near_below = up_t <= fall + SUPPORT_CONTACT_TOL_M
+        contacts = np.vstack([own[near_own, :2], below[near_below, :2]])
+        on_support = bool(
+            np.all(hits.geometry[near_own] < self.num_supports)
+            and np.all(owner[near_below] < self.num_supports)
+        )
+        return fall, contacts, on_support
 
     def add(self, vertices_m: np.ndarray, faces: np.ndarray, local_samples: np.ndarray,
             T: np.ndarray) -> None:
@@ -227,6 +253,26 @@ class _Dropper:
 
     def top_z(self) -> float:
         return float(max(v[:, 2].max() for v, _ in self.meshes))
+
+
+def supported(com_xy: np.ndarray, contacts_xy: np.ndarray,
+              margin_m: float = SUPPORT_MARGIN_M) -> bool:
+    """Whether the centre of mass (2,) lies over the convex hull of the contact points
+    (K, 2), within ``margin_m``: the static stability test of a resting body."""
+    pts = np.asarray(contacts_xy, np.float64)
+    if len(pts) == 0:
+        return False
+    p = np.asarray(com_xy, np.float64)
+    if len(pts) >= 3:
+        try:
+            hull = ConvexHull(pts)
+        except QhullError:
+            hull = None
+        if hull is not None:
+            # Facet equations: n . x + d <= 0 inside, with unit outward normals n.
+            return bool(np.all(hull.equations[:, :2] @ p + hull.equations[:, 2] <= margin_m))
+    # Collinear or tiny contact sets: distance to the nearest contact point.
+    return bool(np.min(np.linalg.norm(pts - p, axis=1)) <= margin_m)
 
 
 def _resting_pose(asset: ObjectAsset, rng: np.random.Generator) -> np.ndarray:
@@ -258,10 +304,14 @@ def _place_objects(
             xy = centre_xy + rng.uniform(-1.0, 1.0, 2) * spread_xy - com_xy
             z0 = dropper.top_z() + DROP_CLEARANCE_M
             T = _translation(np.array([xy[0], xy[1], z0])) @ pose
-            fall = dropper.drop(asset.vertices_m, asset.faces, local, T)
-            if fall is None:
+            landed = dropper.drop(asset.vertices_m, asset.faces, local, T)
+            if landed is None:
                 continue
+            fall, contacts_xy, on_support = landed
             T = _translation(np.array([0.0, 0.0, -fall])) @ T
+            com = T[:3, :3] @ asset.com_m + T[:3, 3]
+            if not on_support and not supported(com[:2], contacts_xy):
+                continue
             top = (asset.vertices_m @ T[:3, :3].T + T[:3, 3])[:, 2].max()
             if top - support_z > MAX_STACK_HEIGHT_M:
                 continue

@@ -136,3 +136,35 @@ def test_bin_scene_with_real_meshes_renders_and_labels(mesh_dir):
     record = SceneGenerator(cfg, split, catalog).generate(0)
     record.validate()
     assert all(o in split.pool("train") for o in record.object_ids)
+
+
+def test_support_test_accepts_a_com_over_its_contacts_and_rejects_an_overhang():
+    from model_export.scenes.scene import supported
+
+    square = np.array([[0, 0], [0.02, 0], [0.02, 0.02], [0, 0.02]], float)
+    assert supported(np.array([0.01, 0.01]), square)
+    assert not supported(np.array([0.05, 0.01]), square)
+    line = np.array([[0, 0], [0.01, 0], [0.02, 0]], float)  # collinear: near a point only
+    assert supported(np.array([0.01, 0.001]), line)
+    assert not supported(np.array([0.01, 0.02]), line)
+    assert not supported(np.array([0.0, 0.0]), np.zeros((0, 2)))
+
+
+def test_stacked_objects_have_their_centre_of_mass_over_what_holds_them(catalog_and_pool):
+    from model_export.scenes.scene import SUPPORT_MARGIN_M
+
+    catalog, pool = catalog_and_pool
+    rng = np.random.default_rng(0)
+    for k in range(3):
+        scene = make_scene("s", "clutter", pool, catalog, np.random.default_rng([9, k]))
+        for obj in scene.objects:
+            pts = sample_surface(obj.vertices_base_m, obj.asset.faces, 0.002, 20000, rng)
+            lowest = pts[:, 2].min()
+            if abs(lowest - scene.support_top_z_m) < 1e-6:
+                continue  # on the table in a stable pose
+            # The centre of mass lies over the object's own lowest region or beyond it
+            # by no more than the contact hull allows: its xy is within the footprint.
+            foot = pts[pts[:, 2] < lowest + 0.01, :2]
+            com = obj.com_base_m[:2]
+            assert np.all(com >= foot.min(axis=0) - SUPPORT_MARGIN_M - 0.01)
+            assert np.all(com <= foot.max(axis=0) + SUPPORT_MARGIN_M + 0.01)
