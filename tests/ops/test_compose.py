@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import re
 from pathlib import Path
 
 import pytest
@@ -72,3 +73,39 @@ def test_prometheus_scrapes_the_service_metrics(repo_root, compose, service):
     targets = [t for group in job["static_configs"] for t in group["targets"]]
     assert f"{SERVICE}:{_served_port(service)}" in targets
     assert prometheus["depends_on"][SERVICE]["condition"] == "service_healthy"
+
+
+def _exported_metric_names(asgi_responses) -> set[str]:
+    """Series names the app's /metrics can carry (histograms with their suffixes)."""
+    app_module = pytest.importorskip("service.api.app", reason="service extra not installed")
+    settings = pytest.importorskip("service.settings").Settings()
+    (response,) = asgi_responses(app_module.create_app(settings), [("GET", "/metrics", {})])
+    names: set[str] = set()
+    for line in response.text.splitlines():
+        if line.startswith("# TYPE "):
+            _, _, name, kind = line.split()
+            names.add(name)
+            if kind == "histogram":
+                names.update(f"{name}{suffix}" for suffix in ("_bucket", "_sum", "_count"))
+    return names
+
+
+def test_alert_rules_are_loaded_and_use_exported_metrics(repo_root, compose, asgi_responses):
+    compose_dir = (repo_root / COMPOSE).parent
+    config = yaml.safe_load((compose_dir / "prometheus.yml").read_text(encoding="utf-8"))
+    (rule_file,) = config["rule_files"]
+    mounts = {}  # container path -> host path, of the bind mounts
+    for volume in compose["services"]["prometheus"]["volumes"]:
+        if volume.startswith("./"):
+            host, container = volume.split(":")[:2]
+            mounts[container] = host
+    assert rule_file in mounts, "prometheus.yml loads a rule file compose does not mount"
+    rules = yaml.safe_load((compose_dir / mounts[rule_file]).read_text(encoding="utf-8"))
+    exported = _exported_metric_names(asgi_responses)
+    alerts = [rule for group in rules["groups"] for rule in group["rules"]]
+    assert {"SuctionGraspNotReady", "SuctionGraspShedding"} <= {a["alert"] for a in alerts}
+    for alert in alerts:
+        expr = alert["expr"]
+        assert expr.count("(") == expr.count(")"), alert["alert"]
+        for name in re.findall(r"\bsuction_grasp_\w+", expr):
+            assert name in exported, f"{alert['alert']}: {name} is not exported by /metrics"
