@@ -408,6 +408,16 @@ def _fmt(value: Any) -> str:
     return str(value)
 
 
+def _baseline_value(manifest: Manifest, key: str) -> str:
+    """The analytic policy's value of metric ``key`` (``split[.head].metric``), or '-'."""
+    baseline = manifest.baseline_metrics
+    parts = key.split(".")
+    for candidate in (key, f"{parts[0]}.{parts[-1]}"):
+        if candidate in baseline:
+            return _fmt(baseline[candidate])
+    return "-"
+
+
 def render_model_card(manifest: Manifest, dataset_description: str) -> str:
     """A human-readable ``MODEL_CARD.md`` for ``manifest``."""
     lines = [
@@ -449,9 +459,8 @@ def render_model_card(manifest: Manifest, dataset_description: str) -> str:
         lines.append("- no training facts were recorded in the checkpoint")
     lines += ["", "## Held-out metrics", ""]
     if manifest.metrics:
-        baseline = manifest.baseline_metrics
         lines += ["| metric | this model | analytic policy |", "|---|---|---|"]
-        lines += [f"| {key} | {_fmt(value)} | {_fmt(baseline[key]) if key in baseline else '-'} |"
+        lines += [f"| {key} | {_fmt(value)} | {_baseline_value(manifest, key)} |"
                   for key, value in sorted(manifest.metrics.items())]
     else:
         lines.append("No evaluation was run before export; this model has no measured metrics.")
@@ -536,19 +545,29 @@ def evaluation_metrics(evaluation: dict[str, Any], model_name: str
                        ) -> tuple[dict[str, float], dict[str, float]]:
     """``(this model's metrics, the analytic policy's)`` from ``model_export.evaluate``'s JSON.
 
-    Its ``rows`` map a row name (the run's name, the analytic baseline, ...) to metrics;
-    keys come back as ``<split>.<metric>``. A JSON without rows is flattened whole.
+    Its ``rows`` map a row name to metrics: the run's rows are ``<name>`` or
+    ``<name>/<head>`` (classifier, sampler, single_point, ...), the baseline's
+    ``analytic``. Keys come back as ``<split>.<head>.<metric>`` (``<split>.<metric>`` for
+    a row named just ``<name>``). When no row carries the run's name, every row but the
+    baseline's is taken. A JSON without rows is flattened whole.
     """
     rows = evaluation.get("rows")
     split = str(evaluation.get("split", "eval"))
     if not isinstance(rows, dict) or not rows:
         return numeric_metrics(evaluation), {}
-    mine = rows.get(model_name)
-    if not isinstance(mine, dict):
-        mine = next((row for name, row in rows.items() if name != ANALYTIC_ROW
-                     and isinstance(row, dict)), {})
-    baseline = rows.get(ANALYTIC_ROW) if isinstance(rows.get(ANALYTIC_ROW), dict) else {}
-    return numeric_metrics(mine, f"{split}."), numeric_metrics(baseline, f"{split}.")
+    own = {name: row for name, row in rows.items() if isinstance(row, dict)
+           and (name == model_name or name.startswith(f"{model_name}/"))}
+    if not own:
+        own = {name: row for name, row in rows.items()
+               if isinstance(row, dict) and name != ANALYTIC_ROW}
+    metrics: dict[str, float] = {}
+    for name, row in own.items():
+        head = name.split("/", 1)[1] if "/" in name else ""
+        metrics.update(numeric_metrics(row, f"{split}.{head}." if head else f"{split}."))
+    baseline = rows.get(ANALYTIC_ROW)
+    baseline_metrics = numeric_metrics(baseline, f"{split}.") if isinstance(baseline, dict) \
+        else {}
+    return metrics, baseline_metrics
 
 
 def numeric_metrics(evaluation: Any, prefix: str = "") -> dict[str, float]:

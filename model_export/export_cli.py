@@ -40,6 +40,8 @@ def run(args: argparse.Namespace) -> int:
     from model_export.export import export_checkpoint
 
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    # The ONNX optimiser logs every deduplicated initializer at INFO.
+    logging.getLogger("onnx_ir").setLevel(logging.WARNING)
     try:
         manifest = export_checkpoint(
             args.checkpoint, args.out, data_root=args.data, split=args.split, name=args.name,

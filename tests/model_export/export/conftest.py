@@ -63,7 +63,9 @@ def small_checkpoint(tmp_path_factory):
     # The layout model_export.evaluate writes beside a checkpoint (plus a baseline row).
     (run_dir / "evaluation.json").write_text(json.dumps({
         "split": "test", "checkpoint": path.name,
-        "rows": {cfg.name: {"f1": 0.42, "top1_cm": 2.5},
+        "rows": {f"{cfg.name}/classifier": {"f1": 0.42, "top1_cm": 2.5},
+                 f"{cfg.name}/sampler": {"coverage": 0.6},
+                 "other-run/classifier": {"f1": 0.99},
                  "analytic": {"f1": 0.30, "top1_cm": 3.1}},
     }))
     return path

@@ -29,11 +29,13 @@ def test_export_checkpoint_records_config_metrics_and_training(small_checkpoint,
     manifest = export_checkpoint(small_checkpoint, tmp_path / "bundle")
     cfg = TrainConfig.from_dict(manifest.training_config)
     assert manifest.num_points == cfg.backbone.num_points == manifest.preprocess["num_points"]
-    assert manifest.metrics == {"test.f1": 0.42, "test.top1_cm": 2.5}
+    assert manifest.metrics == {"test.classifier.f1": 0.42, "test.classifier.top1_cm": 2.5,
+                                "test.sampler.coverage": 0.6}
     assert manifest.baseline_metrics == {"test.f1": 0.30, "test.top1_cm": 3.1}
     assert manifest.cup_radius_m == 0.012 and manifest.label_quality_threshold == 0.5
     card = (tmp_path / "bundle" / "MODEL_CARD.md").read_text()
-    assert "| test.f1 | 0.42 | 0.3 |" in card
+    assert "| test.classifier.f1 | 0.42 | 0.3 |" in card
+    assert "| test.sampler.coverage | 0.6 | - |" in card
     assert manifest.training["step"] == 8 and manifest.training["checkpoint"] == "checkpoint.pt"
     assert manifest.parity.source == "synthetic" and manifest.parity.sample_indices_equal
     assert manifest.positive_threshold == cfg.classifier.decision_threshold
