@@ -94,7 +94,8 @@ class Manifest(_Strict):
     name: str = Field(min_length=1)
     version: str = Field(min_length=1)
     created: str = Field(description="UTC time of export, ISO 8601.")
-    file: str = MODEL_FILE
+    file: str = Field(default=MODEL_FILE, pattern=r"^[A-Za-z0-9._-]+\.onnx$",
+                      description="The ONNX file's name inside the bundle directory.")
     sha256: str = Field(pattern=r"^[0-9a-f]{64}$")
     inputs: list[TensorSpec]
     outputs: list[TensorSpec]

@@ -96,3 +96,9 @@ def test_loading_logs_the_model_identity(bundle_dir, caplog):
     with caplog.at_level(logging.INFO, logger="service.inference.manifest"):
         bundle = load_bundle(bundle_dir)
     assert bundle.manifest.sha256[:12] in caplog.text
+
+
+def test_manifest_may_not_point_outside_its_bundle(bundle_copy):
+    _edit_manifest(bundle_copy, lambda data: data.update(file="../elsewhere/model.onnx"))
+    with pytest.raises(ManifestError, match="schema"):
+        load_bundle(bundle_copy)
