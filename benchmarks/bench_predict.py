@@ -7,7 +7,10 @@ with the number of points that reach the policy (voxel size halved in volume per
 
 Usage: ``python benchmarks/bench_predict.py [--runs N] [--cores K]``. ``--cores``
 (default 2) pins the process to that many cores, the serving target; set before numpy
-and Open3D start their thread pools.
+and Open3D start their thread pools. On a machine shared with other jobs the wall-clock
+figures measure the other jobs too: run it as ``chrt -r 10 python benchmarks/...``
+(root) to take the cores first; the ``cpu`` column (process CPU time) is less
+sensitive to the load either way.
 """
 
 from __future__ import annotations

@@ -252,8 +252,8 @@ def centres_of_mass(
     e1 /= np.linalg.norm(e1)
     e2 = np.cross(up, e1)
     basis = np.stack([e1, e2, up])  # rows: two horizontal axes, then up
-    local = points @ basis.T
-    com_local = contacts @ basis.T
+    local = np.einsum("ij,kj->ik", points, basis)
+    com_local = np.einsum("ij,kj->ik", contacts, basis)
     counts = np.bincount(owner, minlength=num)
     has = counts > 0
     starts = np.r_[0, np.cumsum(counts)[:-1]][has]
@@ -262,7 +262,7 @@ def centres_of_mass(
         hi = np.maximum.reduceat(local[:, :2], starts, axis=0)
         com_local[has, :2] = (lo + hi) / 2
         com_local[has, 2] = np.add.reduceat(local[:, 2], starts) / counts[has]
-    return com_local @ basis
+    return np.einsum("ij,jk->ik", com_local, basis)
 
 
 class AnalyticPolicy:
