@@ -57,6 +57,8 @@ WORKSPACE_MARGIN_RANGE_M = (0.01, 0.08)
 #: Workspace box: below the support top and above the tallest object, metres.
 WORKSPACE_BELOW_M = 0.02
 WORKSPACE_ABOVE_M = 0.10
+#: Share of drawn objects that are real meshes (when the split has any).
+REAL_MESH_SHARE = 0.25
 #: Kinds of scene.
 KINDS = ("single", "clutter", "mixed")
 #: In "mixed" runs: share of single-object scenes, and of clutter scenes in a bin.
@@ -275,6 +277,19 @@ def supported(com_xy: np.ndarray, contacts_xy: np.ndarray,
     return bool(np.min(np.linalg.norm(pts - p, axis=1)) <= margin_m)
 
 
+def draw_objects(pool: list[str], count: int, rng: np.random.Generator) -> list[str]:
+    """``count`` object ids from ``pool`` with replacement; a real mesh (an id with a
+    "/") with probability ``REAL_MESH_SHARE`` when the pool has any, so the few real
+    objects are not drowned by the hundreds of procedural ones."""
+    real = [o for o in pool if "/" in o]
+    procedural = [o for o in pool if "/" not in o]
+    out = []
+    for _ in range(count):
+        source = real if real and (not procedural or rng.random() < REAL_MESH_SHARE) else procedural
+        out.append(source[int(rng.integers(len(source)))])
+    return out
+
+
 def _resting_pose(asset: ObjectAsset, rng: np.random.Generator) -> np.ndarray:
     """A stable pose (drawn by probability) with a random yaw: (4, 4), lowest point z = 0."""
     transforms, probs = asset.stable_poses()
@@ -356,11 +371,11 @@ def make_scene(
     )
     supports = [table_mesh(centre_xy, table_z)]
     if kind == "single":
-        object_ids = [pool[int(rng.integers(len(pool)))]]
+        object_ids = draw_objects(pool, 1, rng)
         spread = np.zeros(2)
     else:
         n = int(rng.integers(CLUTTER_OBJECTS_RANGE[0], CLUTTER_OBJECTS_RANGE[1] + 1))
-        object_ids = [pool[int(i)] for i in rng.integers(len(pool), size=n)]
+        object_ids = draw_objects(pool, n, rng)
         spread = np.full(2, rng.uniform(*CLUTTER_RADIUS_RANGE_M))
     if support == "bin":
         tote = catalog.bin()

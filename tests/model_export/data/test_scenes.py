@@ -168,3 +168,15 @@ def test_stacked_objects_have_their_centre_of_mass_over_what_holds_them(catalog_
             com = obj.com_base_m[:2]
             assert np.all(com >= foot.min(axis=0) - SUPPORT_MARGIN_M - 0.01)
             assert np.all(com <= foot.max(axis=0) + SUPPORT_MARGIN_M + 0.01)
+
+
+def test_real_meshes_get_their_share_of_draws():
+    from model_export.scenes.scene import REAL_MESH_SHARE, draw_objects
+
+    pool = [f"box-{i:04d}" for i in range(300)] + ["ycb/a", "ycb/b"]
+    drawn = draw_objects(pool, 4000, np.random.default_rng(0))
+    share = np.mean(["/" in o for o in drawn])
+    assert abs(share - REAL_MESH_SHARE) < 0.03
+    assert set(drawn) <= set(pool)
+    assert draw_objects(["ycb/a"], 3, np.random.default_rng(0)) == ["ycb/a"] * 3
+    assert all("/" not in o for o in draw_objects(pool[:10], 50, np.random.default_rng(1)))
