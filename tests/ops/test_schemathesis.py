@@ -1,7 +1,8 @@
 """Property-based fuzzing of the HTTP API against its own OpenAPI document.
 
 Schemathesis reads ``/openapi.json`` from the real app (in process, through ASGI, with
-the lifespan run, the real analytic policy and the bundled learned model loaded) and
+the lifespan run, the real analytic policy loaded, and the bundled learned model when
+the checkout has one) and
 generates requests for every operation: schema-valid ones and, in its coverage phase,
 boundary and invalid ones.
 Every response is checked for server errors and against the document (status codes,
@@ -11,34 +12,31 @@ per operation, plus the coverage phase's deterministic cases, counted below.
 
 from __future__ import annotations
 
+import base64
+import io
 import os
 from collections import Counter
 
+import numpy as np
 import pytest
+import schemathesis
+from hypothesis import HealthCheck, settings
+from hypothesis import strategies as st
+from hypothesis.extra.numpy import arrays
+from PIL import Image
+from schemathesis.checks import not_a_server_error
+from schemathesis.config import SchemathesisConfig
 
-schemathesis = pytest.importorskip("schemathesis")
-app_module = pytest.importorskip("service.api.app", reason="service extra not installed")
-
-import base64  # noqa: E402
-import io  # noqa: E402
-import math  # noqa: E402
-
-import numpy as np  # noqa: E402
-from hypothesis import HealthCheck, settings  # noqa: E402
-from hypothesis import strategies as st  # noqa: E402
-from hypothesis.extra.numpy import arrays  # noqa: E402
-from PIL import Image  # noqa: E402
-from schemathesis.checks import not_a_server_error  # noqa: E402
-from schemathesis.config import SchemathesisConfig  # noqa: E402
-
-from service.models import bundled_model_dir  # noqa: E402
-from service.settings import Settings  # noqa: E402
+from service.api import app as app_module
+from service.models import bundled_model_dir
+from service.settings import Settings
 
 pytestmark = pytest.mark.slow
 
 #: Fuzzed (Hypothesis) examples per operation.
 MAX_EXAMPLES = 40
-#: Fixed, so CI failures reproduce; set SUCTION_GRASP_FUZZ_SEED to explore other inputs.
+#: Fixed, and no example database, so every run sends the same requests and a CI
+#: failure reproduces; set SUCTION_GRASP_FUZZ_SEED to explore other inputs.
 SEED = int(os.environ.get("SUCTION_GRASP_FUZZ_SEED", "20261214"))
 #: Statuses the API documents for schema-valid requests it still refuses: the schema
 #: cannot say that base64 must decode to an image, or that the image must match the
@@ -55,7 +53,7 @@ CODE_MODEL_UNAVAILABLE = "model_unavailable"
 CONFIG = SchemathesisConfig.from_dict(
     {
         "seed": SEED,
-        "generation": {"max-examples": MAX_EXAMPLES},
+        "generation": {"max-examples": MAX_EXAMPLES, "database": "none"},
         "phases": {"stateful": {"enabled": False}},
         "checks": {
             "positive_data_acceptance": {
@@ -110,12 +108,13 @@ PLAUSIBLE_POSES = (
     [[1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]],
     [[1.0, 0.0, 0.0, 0.0], [0.0, -1.0, 0.0, 0.0], [0.0, 0.0, -1.0, 0.6], [0.0, 0.0, 0.0, 1.0]],
 )
-#: Largest magnitude whose square is finite in float64.
-MAX_SQUARABLE = 1e154
+#: Largest component magnitude for which the sum of three squares is finite in float64.
+MAX_SQUARABLE = 1e153
 DECODABLE_CONFIG = SchemathesisConfig.from_dict(
     {
         "seed": SEED,
-        "generation": {"max-examples": MAX_DECODABLE_EXAMPLES, "mode": "positive"},
+        "generation": {"max-examples": MAX_DECODABLE_EXAMPLES, "mode": "positive",
+                       "database": "none"},
         "phases": {
             "examples": {"enabled": False},
             "coverage": {"enabled": False},
@@ -153,7 +152,7 @@ MAX_AUTH_EXAMPLES = 20
 AUTH_CONFIG = SchemathesisConfig.from_dict(
     {
         "seed": SEED,
-        "generation": {"max-examples": MAX_AUTH_EXAMPLES},
+        "generation": {"max-examples": MAX_AUTH_EXAMPLES, "database": "none"},
         "phases": {"coverage": {"enabled": False}, "stateful": {"enabled": False}},
         "auth": {"openapi": {"bearerAuth": {"bearer": API_KEY},
                              "apiKeyHeader": {"api_key": API_KEY}}},
@@ -177,9 +176,8 @@ def _png_b64(depth_mm: np.ndarray) -> str:
 
 
 def _normable(vector: list[float]) -> bool:
-    """Whether the Euclidean norm of ``vector`` is finite in float64."""
-    return math.isfinite(sum(v * v for v in vector)) if all(
-        abs(v) < MAX_SQUARABLE for v in vector) else False
+    """Whether the squared Euclidean norm of a 3-vector is finite in float64."""
+    return max(abs(v) for v in vector) < MAX_SQUARABLE
 
 
 @st.composite
@@ -319,6 +317,6 @@ def _plane_request() -> dict:
 
 
 def test_plane_request_is_answered(asgi_responses):
-    # The two xfail tests above fail for their defect alone, not for a bad request.
+    # The two tests above fail for their defect alone, not for a bad request.
     (response,) = asgi_responses(_app(), [("POST", "/v1/predict", {"json": _plane_request()})])
     assert response.status_code == 200, response.text
