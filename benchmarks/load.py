@@ -10,11 +10,15 @@ starts on 127.0.0.1:
 
 Throughput counts successful (200) answers per second; p50 / p90 / p99 are latencies
 of those answers. 503s (the server shedding load, with ``Retry-After``) are counted
-apart: they are the designed answer to saturation, not failures. Any other 5xx or a
-transport error is a failure and makes the exit status 1.
+apart: they are the designed answer to saturation, not failures, and a client that
+gets one waits its ``Retry-After`` as the SDK does (``--no-backoff``: resend at once).
+Any other 5xx or a transport error is a failure and makes the exit status 1.
+``--local`` starts ``python -m service.cli serve`` of this checkout and also reports
+the server's peak resident memory.
 
-The request is a rendered scene (a box and a can on a table, 640 x 480 uint16 PNG by
-default) built with the client SDK, serialised once and sent as-is.
+The request is a rendered scene (a box and a can on a table, 640 x 480 uint16 PNG with
+1.5 mm of sensor noise by default) built with the client SDK, serialised once and sent
+as-is.
 """
 
 from __future__ import annotations
@@ -47,7 +51,6 @@ from clients._core import build_headers, build_predict_request, serialize_reques
 
 PREDICT_PATH = "/v1/predict"
 READY_PATH = "/readyz"
-HEALTH_PATH = "/healthz"
 LOOPBACK = "127.0.0.1"
 ENV_PREFIX = "SUCTION_GRASP_"
 #: Default image size: a RealSense D4xx depth stream.
