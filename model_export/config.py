@@ -94,6 +94,9 @@ class SelectionSamplerConfig(_Strict):
     #: r of gamma = r ** (step / decay_steps), the bound of the uniform relaxation noise.
     relaxation_base: float = Field(default=0.5, ge=0.0, le=1.0)
     relaxation_decay_steps: int = Field(default=500, gt=0)
+    #: Inference: rows pick in turn, each the best point not yet picked (all M distinct);
+    #: off = the thesis's independent argmax per row, which can repeat points.
+    unique_at_inference: bool = False
 
 
 class ChamferSamplerConfig(_Strict):
@@ -167,6 +170,8 @@ class DataConfig(_Strict):
     augment_jitter_m: float = Field(default=0.0, ge=0.0)
     #: Cap on validation scenes per evaluation pass (0: all).
     max_val_scenes: int = Field(default=64, ge=0)
+    #: Training scenes whose point arrays are kept in memory (~60 kB each at 2048 points).
+    cache_scenes: int = Field(default=20000, ge=0)
 
 
 class TrainConfig(_Strict):

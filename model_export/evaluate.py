@@ -5,6 +5,8 @@ Rows (one per method):
 * ``<name>/classifier``: the per-point classifier alone, points ranked by score, its
   top-M (M of the run) as the "sampled" set;
 * ``<name>/sampler``: the learned sampler's picks, ranked by the classifier's score;
+* ``<name>/sampler-unique``: a selection sampler's matrix decoded greedily to M distinct
+  points (``selection.unique_at_inference``), when the run itself did not;
 * ``<name>/sampler@U``: the same picks cut to their first U distinct points, U the
   smallest mean unique count of all samplers evaluated together (the thesis's fair
   comparison at an equal number of unique points);
@@ -31,6 +33,7 @@ import torch
 from model_export import metrics as mx
 from model_export.config import TrainConfig
 from model_export.nets.grasp_net import GraspTrainModule
+from model_export.nets.samplers import SelectionSampler, unique_argmax
 from model_export.train_data import SceneSource, collate, draw_candidates, positive_threshold
 
 logger = logging.getLogger(__name__)
@@ -104,6 +107,8 @@ class NetworkResult:
     classifier: MethodAccumulator
     sampler: MethodAccumulator | None
     single_point: MethodAccumulator | None
+    #: Selection sampler decoded greedily to distinct points (when the run did not).
+    sampler_unique: MethodAccumulator | None
     pr_scores: np.ndarray
     pr_labels: np.ndarray
     #: Per scene (points, sampler picks in sampler order, labels), for the fair cut.
@@ -121,12 +126,20 @@ def evaluate_network(module: GraspTrainModule, cfg: TrainConfig, source: SceneSo
     classifier, sampler_acc = MethodAccumulator(), MethodAccumulator()
     single = MethodAccumulator() if module.single_point is not None else None
     pr_scores, pr_labels, sampler_scenes = [], [], []
+    sampler = module.net.sampler
+    greedy = (MethodAccumulator() if isinstance(sampler, SelectionSampler)
+              and not sampler.unique_at_inference else None)
     rng = np.random.default_rng(SINGLE_POINT_EVAL_SEED)
     for start in range(0, count, EVAL_BATCH):
         scenes = [source[i] for i in range(start, min(start + EVAL_BATCH, count))]
         batch = collate(scenes, threshold)
         scores, samples, sample_scores = (t.numpy() for t in module.net(batch.points,
                                                                         batch.normals))
+        greedy_picks = None
+        if greedy is not None:
+            assert isinstance(sampler, SelectionSampler)
+            features = module.net.backbone(batch.points, batch.normals)
+            greedy_picks = unique_argmax(sampler.logits(features)).numpy()
         for b in range(len(scenes)):
             points = batch.points[b].numpy()
             quality = batch.quality[b].numpy()
@@ -148,6 +161,13 @@ def evaluate_network(module: GraspTrainModule, cfg: TrainConfig, source: SceneSo
                                  quality, labels)
                 _sample_metrics(sampler_acc, points, picks, pick_scores, quality, labels)
                 sampler_scenes.append((points, picks, labels))
+            if greedy is not None and greedy_picks is not None:
+                picks = greedy_picks[b]
+                greedy.counts = greedy.counts + mx.ClassificationCounts.from_predictions(
+                    s[picks] >= decision, labels[picks])
+                _ranking_metrics(greedy, points, mx.rank_by_score(picks, s[picks]), quality,
+                                 labels)
+                _sample_metrics(greedy, points, picks, s[picks], quality, labels)
         if single is not None:
             cands = np.stack([draw_candidates(lab.numpy(), cfg.single_point.candidates_per_scene,
                                               rng) for lab in batch.labels])
@@ -159,7 +179,7 @@ def evaluate_network(module: GraspTrainModule, cfg: TrainConfig, source: SceneSo
             for _ in range(len(scenes)):
                 single.add(candidates=float(cands.shape[1]))
     return NetworkResult(classifier, sampler_acc if module.net.sampler is not None else None,
-                         single, np.concatenate(pr_scores), np.concatenate(pr_labels),
+                         single, greedy, np.concatenate(pr_scores), np.concatenate(pr_labels),
                          sampler_scenes)
 
 
@@ -247,6 +267,8 @@ def network_rows(name: str, result: NetworkResult) -> dict[str, dict[str, float]
     rows[f"{name}/classifier"]["average_precision"] = ap
     if result.sampler is not None:
         rows[f"{name}/sampler"] = result.sampler.summary()
+    if result.sampler_unique is not None:
+        rows[f"{name}/sampler-unique"] = result.sampler_unique.summary()
     if result.single_point is not None:
         rows[f"{name}/single_point"] = result.single_point.summary()
     return rows

@@ -42,6 +42,7 @@ from model_export.nets.grasp_net import GraspTrainModule
 from model_export.nets.samplers import relaxation_bound
 from model_export.plots import plot_loss_curves, plot_precision_recall
 from model_export.train_data import (
+    CachedPoints,
     SceneSource,
     collate,
     open_source,
@@ -238,8 +239,9 @@ def train(cfg: TrainConfig, resume: str | Path | None = None,
         logger.info("resumed from %s at step %d", resume, start_step)
     model = DistributedDataParallel(module) if world > 1 else module
 
-    train_source = train_source if train_source is not None else open_source(
-        cfg, cfg.data.train_split)
+    if train_source is None:
+        train_source = CachedPoints(open_source(cfg, cfg.data.train_split),
+                                    cfg.data.cache_scenes)
     if val_source is None and is_main:
         val_source = open_source(cfg, cfg.data.val_split)
     threshold = positive_threshold(train_source)

@@ -255,6 +255,45 @@ class ProceduralScenes:
         return self._cache[i]
 
 
+@dataclass
+class SlimScene:
+    """The per-point arrays training reads, without the depth image."""
+
+    points_base_m: np.ndarray
+    normals_base: np.ndarray
+    quality: np.ndarray
+    collision: np.ndarray
+    instance_ids: np.ndarray
+    scene_id: str
+
+
+class CachedPoints:
+    """Keeps the training fields of up to ``capacity`` scenes of ``source`` in memory
+    (about 60 kB a scene at 2048 points), so each step does not re-read and decode
+    whole shard entries (depth images included)."""
+
+    def __init__(self, source: SceneSource, capacity: int) -> None:
+        self.source = source
+        self.card = source.card
+        self.capacity = capacity
+        self._cache: dict[int, SlimScene] = {}
+
+    def __len__(self) -> int:
+        return len(self.source)
+
+    def __getitem__(self, i: int) -> SlimScene:
+        hit = self._cache.get(i)
+        if hit is not None:
+            return hit
+        scene = self.source[i]
+        slim = SlimScene(np.asarray(scene.points_base_m), np.asarray(scene.normals_base),
+                         np.asarray(scene.quality), np.asarray(scene.collision),
+                         np.asarray(scene.instance_ids), scene.scene_id)
+        if len(self._cache) < self.capacity:
+            self._cache[i] = slim
+        return slim
+
+
 #: Seed offsets keeping procedural train, validation and test scenes disjoint.
 PROCEDURAL_SPLIT_SEEDS = {"train": 0, "val": 1, "test": 2}
 

@@ -29,6 +29,7 @@ from model_export.dataset.generate import (
 from model_export.dataset.preview import write_preview
 from model_export.dataset.record import SceneRecord
 from model_export.dataset.shards import write_shard
+from model_export.labels.labeller import GRAVITY_BASE
 from model_export.dataset.splits import (
     SPLITS,
     ObjectSplit,
@@ -89,6 +90,17 @@ def settings_of(config: SynthConfig, split: ObjectSplit) -> dict:
         "held_out_families": list(split.held_out_families),
         "scenes_per_shard": config.scenes_per_shard,
         "image_width": config.image_width,
+        "objects_per_split": {s: len(split.pool(s)) for s in SPLITS},
+        "sensor_presets": [p.name for p in config.presets()],
+        "label_model": {
+            "scorer": "service.scoring.suction.score_suction",
+            "surface": "per-contact ray-cast samples of the true meshes",
+            "approach": "-true normal",
+            "gravity_base": list(GRAVITY_BASE),
+            "com": "object's true centre of mass, unit mass",
+            "support_points": "not scored: quality = seal = wrench = 0",
+        },
+        "settling": "physics-free drop with static stability check",
     }
 
 

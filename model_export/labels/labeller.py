@@ -24,7 +24,7 @@ from service.scoring.suction import SurfaceIndex, score_suction
 from service.types import DEFAULT_CUP_RADIUS_M
 
 #: Gravity direction in the base frame (base z up).
-GRAVITY_BASE = np.array([0.0, 0.0, -1.0])
+GRAVITY_BASE = (0.0, 0.0, -1.0)
 #: An observation farther than this from its pixel's true hit is relabelled from the
 #: nearest true surface point instead (metres).
 PIXEL_HIT_TOLERANCE_M = 0.01

@@ -14,6 +14,9 @@ from torch import Tensor, nn
 from model_export.config import ChamferSamplerConfig, SelectionSamplerConfig
 from model_export.nets.pointnet2 import SharedMLP, gather_points, knn
 
+#: Logit given to already-picked points in greedy unique decoding (finite, so no inf
+#: reaches the ONNX graph).
+TAKEN_LOGIT = -1e9
 #: Floor on the squared projection temperature t^2, so the softmax never divides by 0.
 MIN_PROJECTION_T2 = 1e-4
 #: The generator's last layer starts this small, so generated points start near the
@@ -49,6 +52,7 @@ class SelectionSampler(nn.Module):
         super().__init__()
         self.num_samples = cfg.num_samples
         self.temperature = cfg.temperature
+        self.unique_at_inference = cfg.unique_at_inference
         self.local = SharedMLP(in_channels, cfg.local_widths)
         self.head = SharedMLP(2 * self.local.out_channels, cfg.head_widths)
         self.out = nn.Linear(self.head.out_channels, cfg.num_samples)
@@ -60,8 +64,10 @@ class SelectionSampler(nn.Module):
         return self.out(self.head(torch.cat([local, global_feature], dim=-1))).transpose(1, 2)
 
     def indices(self, features: Tensor) -> Tensor:
-        """Inference: (B, N, C) -> (B, M) int64, the argmax of every row."""
-        return self.logits(features).argmax(dim=-1)
+        """Inference: (B, N, C) -> (B, M) int64, the argmax of every row (or the greedy
+        distinct decoding when ``unique_at_inference``)."""
+        logits = self.logits(features)
+        return unique_argmax(logits) if self.unique_at_inference else logits.argmax(dim=-1)
 
     def forward(self, features: Tensor, noise: Tensor | None = None) -> tuple[Tensor, Tensor]:
         """(B, N, C), optional noise (B, M, N) -> selection (B, M, N), indices (B, M).
@@ -86,6 +92,20 @@ class SelectionSampler(nn.Module):
         batch, rows, n = selection.shape
         index = torch.arange(n, device=selection.device).expand(batch, rows, n)
         return selection, index
+
+
+def unique_argmax(logits: Tensor) -> Tensor:
+    """Greedy distinct decoding of a selection matrix: row m takes its best point among
+    those rows 0..m-1 did not take. (B, M, N) -> (B, M) int64, distinct per scene when
+    M <= N. M is static, so the loop unrolls into M small steps in an exported graph."""
+    batch, rows, n = logits.shape
+    taken = torch.zeros(batch, n, dtype=torch.bool, device=logits.device)
+    picks = []
+    for m in range(rows):
+        idx = logits[:, m].masked_fill(taken, TAKEN_LOGIT).argmax(dim=-1, keepdim=True)
+        taken = taken.scatter(1, idx, True)
+        picks.append(idx)
+    return torch.cat(picks, dim=1)
 
 
 def relaxation_bound(step: int, base: float, decay_steps: int) -> float:
