@@ -4,7 +4,12 @@ import torch
 from model_export.nets.classifier import PointClassifier, positive_probability
 from model_export.nets.grasp_net import GraspNet, GraspTrainModule
 from model_export.nets.pointnet2 import centre_cloud
-from model_export.nets.samplers import ChamferSampler, SelectionSampler, relaxation_bound
+from model_export.nets.samplers import (
+    ChamferSampler,
+    SelectionSampler,
+    relaxation_bound,
+    unique_argmax,
+)
 from model_export.nets.single_point import SinglePointScorer
 
 N = 256
@@ -152,3 +157,21 @@ def test_train_module_outputs_and_gradients(sampler, tiny_cfg, cloud):
         loss = loss + out.projection_t2 + out.generated_xyz.square().mean()
     loss.backward()
     _assert_all_grads(module)
+
+
+def test_unique_argmax_never_repeats_and_keeps_the_first_rows_choice():
+    logits = torch.zeros(1, 3, 4)
+    logits[0, :, 2] = 5.0  # every row prefers point 2
+    logits[0, 1, 0] = 1.0
+    idx = unique_argmax(logits)
+    assert idx.tolist() == [[2, 0, 1]]  # row 1 falls back to 0, row 2 to the first free
+
+
+def test_selection_sampler_unique_inference_gives_distinct_indices(tiny_cfg):
+    cfg = tiny_cfg(**{"selection.unique_at_inference": True}).selection
+    sampler = SelectionSampler(C, cfg)
+    sampler(_features())
+    sampler.eval()
+    with torch.no_grad():
+        idx = sampler.indices(_features(seed=4))
+    assert all(len(set(row)) == cfg.num_samples for row in idx.tolist())

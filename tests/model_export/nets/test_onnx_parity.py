@@ -22,9 +22,15 @@ OUTPUT_NAMES = ["point_scores", "sample_indices", "sample_scores"]
 SCORE_TOLERANCE = 1e-4
 
 
-@pytest.mark.parametrize("sampler", ["selection", "chamfer", "none"])
-def test_onnxruntime_matches_torch_with_dynamic_batch(sampler, tiny_cfg, cloud, tmp_path):
-    net = GraspNet.from_config(tiny_cfg(sampler))
+@pytest.mark.parametrize(("sampler", "overrides"), [
+    ("selection", {}),
+    ("selection", {"selection.unique_at_inference": True}),
+    ("chamfer", {}),
+    ("none", {}),
+])
+def test_onnxruntime_matches_torch_with_dynamic_batch(sampler, overrides, tiny_cfg, cloud,
+                                                      tmp_path):
+    net = GraspNet.from_config(tiny_cfg(sampler, **overrides))
     points, normals = cloud(batch=3, seed=1)
     net.train()
     net(points, normals)  # BN running statistics that are not the identity

@@ -23,7 +23,8 @@ def test_evaluation_writes_every_row_and_report(two_checkpoints, tmp_path):
     out = tmp_path / "eval"
     report = evaluate_checkpoints(two_checkpoints, None, "test", out)
     rows = report["rows"]
-    for name in ("selection/classifier", "selection/sampler", "selection/single_point",
+    for name in ("selection/classifier", "selection/sampler", "selection/sampler-unique",
+                 "selection/single_point",
                  "chamfer/classifier", "chamfer/sampler"):
         assert name in rows, name
     fair = [n for n in rows if "/sampler@" in n]
@@ -36,6 +37,7 @@ def test_evaluation_writes_every_row_and_report(two_checkpoints, tmp_path):
         assert key in classifier, key
     assert classifier["top5_distance_m"] <= classifier["top1_distance_m"]
     assert 0.0 <= rows["selection/sampler"]["coverage"] <= 1.0
+    assert rows["selection/sampler-unique"]["unique"] == 1.0
     for name in ("evaluation.json", "report.md", "precision_recall.png", "pick_success.png"):
         assert (out / name).is_file(), name
     assert "selection/sampler" in (out / "report.md").read_text()
