@@ -31,7 +31,7 @@ logger = logging.getLogger(__name__)
 GENERATOR_VERSION = "1.0.0"
 #: Attempts per scene before giving up (an attempt fails when the camera sees too few
 #: points of the workspace, e.g. looking past the objects).
-MAX_ATTEMPTS = 5
+MAX_ATTEMPTS = 8
 #: An observation needs at least this many preprocessed points to become a scene.
 MIN_CLOUD_POINTS = 256
 #: ... and at least this many of its input points on objects.
@@ -100,7 +100,12 @@ class SceneGenerator:
         last_error = "no attempt"
         for attempt in range(MAX_ATTEMPTS):
             rng = np.random.default_rng([cfg.seed, index, attempt])
-            record, last_error = self._attempt(index, attempt, split_name, pool, rng)
+            try:
+                record, last_error = self._attempt(index, attempt, split_name, pool, rng)
+            except (RuntimeError, ValueError) as exc:
+                # A scene that cannot be built (nothing placeable, a degenerate view) is
+                # one more rejected attempt, not the end of a long run.
+                record, last_error = None, f"{type(exc).__name__}: {exc}"
             if record is not None:
                 return record
             logger.debug("scene %d attempt %d rejected: %s", index, attempt, last_error)
