@@ -106,6 +106,7 @@ class SceneGenerator:
                 # A scene that cannot be built (nothing placeable, a degenerate view) is
                 # one more rejected attempt, not the end of a long run.
                 record, last_error = None, f"{type(exc).__name__}: {exc}"
+                logger.warning("scene %d attempt %d failed: %s", index, attempt, last_error)
             if record is not None:
                 return record
             logger.debug("scene %d attempt %d rejected: %s", index, attempt, last_error)
