@@ -304,7 +304,7 @@ def train(cfg: TrainConfig, resume: str | Path | None = None,
             with log_path.open("a") as fh:
                 fh.write(_json_line(record) + "\n")
             window_start, window_steps = time.perf_counter(), 0
-        if is_main and (done % cfg.eval_every == 0 or final):
+        if is_main and (done % cfg.eval_every == 0 or final or stopping):
             assert val_source is not None
             val, (scores, labels) = validation_metrics(module, cfg, val_source)
             result.val_metrics = val
