@@ -4,6 +4,7 @@ with the figures METHOD.md §7 quotes for the suction model."""
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import trimesh
 
 from model_export.labels.labeller import (
@@ -178,3 +179,27 @@ def test_own_ray_samples_agree_with_pooled_samples():
         pooled.quality >= DEFAULT_POSITIVE_THRESHOLD
     )
     assert agree.mean() > 0.97
+
+
+@pytest.mark.realdata
+def test_real_cracker_box_lying_flat_is_positive_at_its_centre_only(mesh_dir):
+    from model_export.objects.meshes import REAL_MESHES, load_mesh_asset
+
+    spec = next(s for s in REAL_MESHES if s.object_id == "ycb/003_cracker_box")
+    box = load_mesh_asset(spec, mesh_dir)
+    # Lie it on its largest face: the thinnest extent (x) becomes vertical.
+    R = trimesh.transformations.rotation_matrix(np.pi / 2, [0, 1, 0])[:3, :3]
+    lying = (box.vertices_m @ R.T)
+    T = pose_at(-lying[:, 2].min(), R)
+    scene = overhead_scene([(box, T)])
+    top = (box.vertices_m @ T[:3, :3].T + T[:3, 3])[:, 2].max()
+    com = T[:3, :3] @ box.com_m + T[:3, 3]
+    ray = scene.raycaster().cast(np.array([[com[0], com[1], 1.0]]), np.array([[0, 0, -1.0]]))
+    centre = np.array([[com[0], com[1], 1.0 - ray.t[0]]])
+    assert abs(centre[0, 2] - top) < 0.005
+    extent = box.extents_m[[1, 2]]  # the face's two sides, now horizontal
+    corner = centre + [[0.0, extent[0] / 2 - 0.002, 0.0]]
+    quality, *_ = score_contacts(scene, np.vstack([centre, corner]), np.array([UP, UP]),
+                                 np.zeros(2, np.int64))
+    assert quality[0] >= DEFAULT_POSITIVE_THRESHOLD
+    assert quality[1] < DEFAULT_POSITIVE_THRESHOLD
