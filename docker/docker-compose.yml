@@ -20,6 +20,9 @@ services:
       # Off for a lab bench. To require keys, set SUCTION_GRASP_AUTH_ENABLED to
       # "true" and SUCTION_GRASP_API_KEYS to a comma-separated list (>= 16 chars each).
       SUCTION_GRASP_AUTH_ENABLED: "false"
+      # Native thread pools size themselves from the host's cores, not from `cpus`.
+      OMP_NUM_THREADS: "2"
+      OPENBLAS_NUM_THREADS: "2"
     read_only: true
     tmpfs:
       - /tmp

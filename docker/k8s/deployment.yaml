@@ -63,6 +63,19 @@ spec:
           envFrom:
             - configMapRef:
                 name: suction-grasp
+          # Native thread pools (OpenMP, OpenBLAS) size themselves from the node's core
+          # count, not from the pod's CPU limit: on a large node they would start dozens
+          # of threads and the CFS quota would throttle every inference. Cap them at
+          # the limit.
+          env:
+            - name: OMP_NUM_THREADS
+              valueFrom:
+                resourceFieldRef:
+                  resource: limits.cpu
+            - name: OPENBLAS_NUM_THREADS
+              valueFrom:
+                resourceFieldRef:
+                  resource: limits.cpu
           resources:
             # Requests equal limits: Guaranteed QoS, so inference latency does not
             # depend on what the neighbours on the node do.

@@ -12,6 +12,8 @@ import yaml
 COMPOSE = Path("docker/docker-compose.yml")
 SERVICE = "suction-grasp"
 ENV_PREFIX = "SUCTION_GRASP_"
+#: Thread-pool sizes of native libraries, which must match the container's CPUs.
+NATIVE_THREAD_VARIABLES = {"OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS"}
 
 
 @pytest.fixture(scope="module")
@@ -56,6 +58,9 @@ def test_service_environment_is_valid_settings(service, monkeypatch):
         if name.startswith(ENV_PREFIX):
             monkeypatch.delenv(name)
     for name, value in service["environment"].items():
+        if name in NATIVE_THREAD_VARIABLES:
+            assert str(value) == str(service["cpus"]), name
+            continue
         assert name.startswith(ENV_PREFIX) and name.removeprefix(ENV_PREFIX).lower() in fields
         monkeypatch.setenv(name, str(value))
     settings_module.Settings()

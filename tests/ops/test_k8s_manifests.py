@@ -208,6 +208,12 @@ def test_container_is_non_root_with_a_read_only_root_filesystem(repo_root, deplo
     assert pod["runAsUser"] == image_uid
 
 
+def test_native_thread_pools_are_capped_at_the_cpu_limit(container):
+    env = {item["name"]: item for item in container["env"]}
+    for name in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+        assert env[name]["valueFrom"]["resourceFieldRef"]["resource"] == "limits.cpu", name
+
+
 def test_tmp_is_a_writable_volume(deployment, container):
     volumes = {v["name"]: v for v in deployment["spec"]["template"]["spec"]["volumes"]}
     mounts = {m["mountPath"]: m for m in container["volumeMounts"]}
