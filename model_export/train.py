@@ -244,6 +244,9 @@ def train(cfg: TrainConfig, resume: str | Path | None = None,
                                     cfg.data.cache_scenes)
     if val_source is None and is_main:
         val_source = open_source(cfg, cfg.data.val_split)
+    if is_main and len(val_source) == 0:
+        logger.warning("validation split %r is empty: no validation, no best.pt",
+                       cfg.data.val_split)
     threshold = positive_threshold(train_source)
     facts = _card_facts(train_source)
     if is_main:
@@ -304,8 +307,8 @@ def train(cfg: TrainConfig, resume: str | Path | None = None,
             with log_path.open("a") as fh:
                 fh.write(_json_line(record) + "\n")
             window_start, window_steps = time.perf_counter(), 0
-        if is_main and (done % cfg.eval_every == 0 or final or stopping):
-            assert val_source is not None
+        if is_main and val_source is not None and len(val_source) > 0 and (
+                done % cfg.eval_every == 0 or final or stopping):
             val, (scores, labels) = validation_metrics(module, cfg, val_source)
             result.val_metrics = val
             with log_path.open("a") as fh:
