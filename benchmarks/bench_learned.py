@@ -67,7 +67,7 @@ DROPOUT_FRACTION = 0.02
 MAX_IMAGE_PIXELS = 4096 * 4096
 SEED = 0
 STAGES = ("decode", "backproject", "preprocess", "normals", "sample", "inference",
-          "postprocess", "total")
+          "postprocess", "total", "cpu")
 #: Level widths of the points-versus-time networks relative to N (the default config's
 #: 2048 -> 512 -> 128 centroids).
 LEVEL_FRACTIONS = (0.25, 0.0625)
@@ -116,6 +116,7 @@ def time_predictor(predictor: Predictor, policy: str, data: list[tuple[bytes, np
                           INTRINSICS, T_base_cam, params)
     for _ in range(repeats):
         for png, T_base_cam in data:
+            cpu_start = time.process_time()
             start = time.perf_counter()
             depth_m = decode_png_depth(png, max_pixels=MAX_IMAGE_PIXELS).astype(np.float32) * 1e-3
             decode_ms = (time.perf_counter() - start) * 1e3
@@ -123,6 +124,9 @@ def time_predictor(predictor: Predictor, policy: str, data: list[tuple[bytes, np
             timings = dict(prediction.timings_ms)
             timings["decode"] = decode_ms
             timings["total"] = timings["total"] + decode_ms
+            # CPU seconds of every thread of this process: on a busy machine, closer to
+            # what the request costs than the wall clock (which includes waiting).
+            timings["cpu"] = (time.process_time() - cpu_start) * 1e3
             timings["num_points"] = prediction.num_points
             for key, value in timings.items():
                 stages.setdefault(key, []).append(float(value))
@@ -280,7 +284,8 @@ def main(argv: list[str] | None = None) -> int:
         sizes = [int(p) for p in args.points.split(",") if p.strip()]
         if sizes:
             print("\npoints versus time (untrained networks, timing only; ms, p50)")
-            print(f"  {'N':>6}{'sample':>9}{'inference':>11}{'total':>9}{'ms/kpt':>9}")
+            print(f"  {'N':>6}{'sample':>9}{'normals':>9}{'inference':>11}{'total':>9}"
+                  f"{'cpu':>9}{'inference ms/kpt':>18}")
             rows = []
             for num_points in sizes:
                 net_dir = export_network(num_points, Path(tmp) / f"n{num_points}",
@@ -289,11 +294,13 @@ def main(argv: list[str] | None = None) -> int:
                     intra_op_threads=args.threads)))
                 stages = time_predictor(Predictor({"learned": policy}, "learned"), "learned",
                                         data, args.repeats)
-                row = {k: percentile(stages[k], 50) for k in ("sample", "inference", "total")}
+                row = {k: percentile(stages[k], 50)
+                       for k in ("sample", "normals", "inference", "total", "cpu")}
                 row["num_points"] = num_points
                 rows.append(row)
-                print(f"  {num_points:>6}{row['sample']:>9.1f}{row['inference']:>11.1f}"
-                      f"{row['total']:>9.1f}{row['inference'] / num_points * 1e3:>9.2f}")
+                print(f"  {num_points:>6}{row['sample']:>9.1f}{row['normals']:>9.1f}"
+                      f"{row['inference']:>11.1f}{row['total']:>9.1f}{row['cpu']:>9.1f}"
+                      f"{row['inference'] / num_points * 1e3:>18.2f}")
             report["points_vs_time"] = rows
     if args.json is not None:
         args.json.write_text(json.dumps(report, indent=2) + "\n")
