@@ -41,7 +41,7 @@ class ShardDataset:
             path = self.root / rel
             meta = json.loads(path.with_suffix(".json").read_text())
             self._index.extend((path, j) for j in range(meta["num_scenes"]))
-        self._open: OrderedDict[Path, np.lib.npyio.NpzFile] = OrderedDict()
+        self._open: OrderedDict[Path, tuple[np.lib.npyio.NpzFile, list[dict]]] = OrderedDict()
 
     @property
     def num_points(self) -> int:
@@ -51,23 +51,25 @@ class ShardDataset:
         return len(self._index)
 
     def _npz(self, path: Path):
-        npz = self._open.get(path)
-        if npz is None:
+        """The open shard and its parsed scene metadata (a few shards kept open)."""
+        entry = self._open.get(path)
+        if entry is None:
             npz = np.load(path, allow_pickle=False)
-            self._open[path] = npz
+            scenes = json.loads(npz["meta"].tobytes().decode("utf-8"))["scenes"]
+            entry = (npz, scenes)
+            self._open[path] = entry
             if len(self._open) > _OPEN_SHARDS:
-                _, old = self._open.popitem(last=False)
+                _, (old, _) = self._open.popitem(last=False)
                 old.close()
         else:
             self._open.move_to_end(path)
-        return npz
+        return entry
 
     def __getitem__(self, i: int) -> SceneRecord:
         if not -len(self) <= i < len(self):
             raise IndexError(f"index {i} out of range for {len(self)} scenes")
         path, j = self._index[i]
-        npz = self._npz(path)
-        scenes = json.loads(npz["meta"].tobytes().decode("utf-8"))["scenes"]
+        npz, scenes = self._npz(path)
         arrays = {name: npz[f"{j:04d}/{name}"] for name in (*IMAGE_FIELDS, *POINT_FIELDS)}
         scene = scenes[j]
         return SceneRecord(
@@ -76,7 +78,7 @@ class ShardDataset:
         )
 
     def close(self) -> None:
-        for npz in self._open.values():
+        for npz, _ in self._open.values():
             npz.close()
         self._open.clear()
 
