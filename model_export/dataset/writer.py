@@ -29,13 +29,13 @@ from model_export.dataset.generate import (
 from model_export.dataset.preview import write_preview
 from model_export.dataset.record import SceneRecord
 from model_export.dataset.shards import write_shard
-from model_export.labels.labeller import GRAVITY_BASE
 from model_export.dataset.splits import (
     SPLITS,
     ObjectSplit,
     build_object_split,
     split_scene_indices,
 )
+from model_export.labels.labeller import GRAVITY_BASE
 from model_export.objects.catalog import ObjectCatalog
 from model_export.objects.meshes import available_real_meshes
 
