@@ -141,3 +141,23 @@ def test_hard_material_objects_lose_the_claimed_share_of_pixels():
         assert abs(mask[instance == i].mean() - 0.4) < 1e-3
     never = replace(model, material_dropout_probability=0.0)
     assert not material_dropout_mask(instance, never, np.random.default_rng(7)).any()
+
+
+def test_sampled_sensors_stay_in_the_documented_ranges():
+    from model_export.scenes.cameras import SENSOR_PRESETS
+
+    rng = np.random.default_rng(8)
+    for preset in SENSOR_PRESETS:
+        for _ in range(20):
+            m = SensorModel.sample(preset, preset.fx, rng)
+            assert m.kind == preset.kind and m.focal_px == preset.fx
+            assert 0.0 <= m.hole_fraction <= 0.03
+            assert 65.0 <= m.grazing_start_deg <= 78.0 < m.grazing_full_deg
+            if m.kind == "stereo":
+                assert 0.04 <= m.disparity_noise_px <= 0.12 and m.stereo_shadows
+                assert m.baseline_m == preset.baseline_m
+                # D4xx datasheet: under 2 % RMS error at 2 m.
+                assert m.sigma_z_m(2.0) < 0.02 * 2.0
+            else:
+                assert not m.stereo_shadows
+                assert 0.0005 <= m.tof_noise_floor_m <= 0.002
