@@ -384,8 +384,8 @@ def make_scene(
         ) @ _rot_z(rng.uniform(0, 2 * np.pi))
         supports.append((tote.vertices_m @ T_bin[:3, :3].T + T_bin[:3, 3], tote.faces))
         half = BIN_INTERIOR_FRACTION * tote.extents_m[:2] / 2
-        # Drop in the bin's own axes: rotate the spread box by the bin's yaw (use the
-        # inscribed square of the rotated box so drops stay inside in any yaw).
+        # Drops land in a base-aligned square of half-size h = min(half): its corners are
+        # h * sqrt(2) from the centre, inside the bin's short half-extent for any yaw.
         spread = np.full(2, half.min())
     dropper = _Dropper(supports, rng)
     objects = _place_objects(object_ids, catalog, dropper, centre_xy, spread, table_z, rng)
