@@ -33,6 +33,7 @@ import tempfile
 import time
 import warnings
 from collections.abc import Sequence
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -234,6 +235,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--stride", type=int, default=None,
                         help="also time the learned policy with this pixel stride (a "
                         "departure from the training preprocessing)")
+    parser.add_argument("--what-if", default="",
+                        help="also time preprocessing parameters the model was not trained "
+                        "with, e.g. 'pixel_stride=2,voxel_size_m=0.008,outlier_method=none' "
+                        "(for choosing a dataset's parameters; answers are not valid)")
     parser.add_argument("--json", type=Path, default=None, help="also write the figures here")
     args = parser.parse_args(argv)
 
@@ -262,6 +267,16 @@ def main(argv: list[str] | None = None) -> int:
             strided = LearnedPolicy(bundle, FastPath(pixel_stride=args.stride))
             columns[f"stride{args.stride}"] = time_predictor(
                 Predictor({"learned": strided}, "learned"), "learned", data, args.repeats)
+        if args.what_if:
+            # Timing of preprocessing a model has NOT been trained with: for choosing the
+            # parameters of the next dataset, never for serving.
+            changes = dict(item.split("=", 1) for item in args.what_if.split(","))
+            typed = {k: type(getattr(learned.preprocess_params, k))(v) for k, v in changes.items()}
+            what_if = LearnedPolicy(bundle)
+            what_if.preprocess_params = replace(what_if.preprocess_params, **typed)
+            columns["what-if"] = time_predictor(Predictor({"learned": what_if}, "learned"),
+                                                "learned", data, args.repeats)
+            report["what_if"] = typed
         if args.plain:
             plain = LearnedPolicy(bundle, FastPath(lazy_normals=False, bucket_fps=False))
             columns["plain"] = time_predictor(Predictor({"learned": plain}, "learned"),
