@@ -21,6 +21,9 @@ selection:
   temperature: 0.033
   relaxation_base: 0.5
   relaxation_decay_steps: 1000
+  # Serve M distinct points (greedy decoding); evaluate also reports the thesis's
+  # independent argmax as <name>/sampler-argmax.
+  unique_at_inference: true
 chamfer:
   num_samples: 64
   local_widths: [64, 128]

@@ -5,8 +5,9 @@ Rows (one per method):
 * ``<name>/classifier``: the per-point classifier alone, points ranked by score, its
   top-M (M of the run) as the "sampled" set;
 * ``<name>/sampler``: the learned sampler's picks, ranked by the classifier's score;
-* ``<name>/sampler-unique``: a selection sampler's matrix decoded greedily to M distinct
-  points (``selection.unique_at_inference``), when the run itself did not;
+* ``<name>/sampler-unique`` or ``<name>/sampler-argmax``: a selection sampler's matrix
+  decoded the other way: greedily to M distinct points (``selection.unique_at_inference``)
+  when the run uses the thesis's independent argmax, and vice versa;
 * ``<name>/sampler@U``: the same picks cut to their first U distinct points, U the
   smallest mean unique count of all samplers evaluated together (the thesis's fair
   comparison at an equal number of unique points);
@@ -107,12 +108,15 @@ class NetworkResult:
     classifier: MethodAccumulator
     sampler: MethodAccumulator | None
     single_point: MethodAccumulator | None
-    #: Selection sampler decoded greedily to distinct points (when the run did not).
-    sampler_unique: MethodAccumulator | None
+    #: A selection sampler's matrix decoded the other way (greedy distinct picks when
+    #: the run uses independent argmax, and vice versa).
+    sampler_alternate: MethodAccumulator | None
     pr_scores: np.ndarray
     pr_labels: np.ndarray
     #: Per scene (points, sampler picks in sampler order, labels), for the fair cut.
     sampler_scenes: list[tuple[np.ndarray, np.ndarray, np.ndarray]]
+    #: Row suffix of ``sampler_alternate``: "sampler-unique" or "sampler-argmax".
+    alternate_name: str = ""
 
 
 @torch.no_grad()
@@ -127,8 +131,10 @@ def evaluate_network(module: GraspTrainModule, cfg: TrainConfig, source: SceneSo
     single = MethodAccumulator() if module.single_point is not None else None
     pr_scores, pr_labels, sampler_scenes = [], [], []
     sampler = module.net.sampler
-    greedy = (MethodAccumulator() if isinstance(sampler, SelectionSampler)
-              and not sampler.unique_at_inference else None)
+    # A selection sampler is also scored with the other decoding of its matrix.
+    greedy = MethodAccumulator() if isinstance(sampler, SelectionSampler) else None
+    alternate = ("sampler-argmax" if isinstance(sampler, SelectionSampler)
+                 and sampler.unique_at_inference else "sampler-unique")
     rng = np.random.default_rng(SINGLE_POINT_EVAL_SEED)
     for start in range(0, count, EVAL_BATCH):
         scenes = [source[i] for i in range(start, min(start + EVAL_BATCH, count))]
@@ -139,7 +145,9 @@ def evaluate_network(module: GraspTrainModule, cfg: TrainConfig, source: SceneSo
         if greedy is not None:
             assert isinstance(sampler, SelectionSampler)
             features = module.net.backbone(batch.points, batch.normals)
-            greedy_picks = unique_argmax(sampler.logits(features)).numpy()
+            logits = sampler.logits(features)
+            greedy_picks = (logits.argmax(dim=-1) if sampler.unique_at_inference
+                            else unique_argmax(logits)).numpy()
         for b in range(len(scenes)):
             points = batch.points[b].numpy()
             quality = batch.quality[b].numpy()
@@ -180,7 +188,7 @@ def evaluate_network(module: GraspTrainModule, cfg: TrainConfig, source: SceneSo
                 single.add(candidates=float(cands.shape[1]))
     return NetworkResult(classifier, sampler_acc if module.net.sampler is not None else None,
                          single, greedy, np.concatenate(pr_scores), np.concatenate(pr_labels),
-                         sampler_scenes)
+                         sampler_scenes, alternate)
 
 
 def equal_unique_rows(results: dict[str, NetworkResult]) -> dict[str, dict[str, float]]:
@@ -267,8 +275,8 @@ def network_rows(name: str, result: NetworkResult) -> dict[str, dict[str, float]
     rows[f"{name}/classifier"]["average_precision"] = ap
     if result.sampler is not None:
         rows[f"{name}/sampler"] = result.sampler.summary()
-    if result.sampler_unique is not None:
-        rows[f"{name}/sampler-unique"] = result.sampler_unique.summary()
+    if result.sampler_alternate is not None:
+        rows[f"{name}/{result.alternate_name}"] = result.sampler_alternate.summary()
     if result.single_point is not None:
         rows[f"{name}/single_point"] = result.single_point.summary()
     return rows
