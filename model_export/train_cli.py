@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import sys
 from typing import Any
 
@@ -52,6 +53,8 @@ def run(args: argparse.Namespace) -> int:
     cfg = load_config(args.config, overrides)
     result = train(cfg, resume=args.resume, stop_at_step=args.stop_at_step,
                    max_minutes=args.max_minutes)
+    if os.environ.get("RANK", "0") != "0":  # under torchrun only rank 0 reports
+        return 0
     print(f"trained to step {result.step}; mean step {result.mean_step_time_s:.3f} s; "
           f"last checkpoint {result.last_checkpoint}; best {result.best_checkpoint}")
     if result.val_metrics:
