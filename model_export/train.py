@@ -256,7 +256,10 @@ def train(cfg: TrainConfig, resume: str | Path | None = None,
     n_points = cfg.backbone.num_points
     candidates = cfg.single_point.candidates_per_scene if cfg.single_point.enabled else 0
 
-    result = TrainResult(step=start_step, last_checkpoint=None, best_checkpoint=None)
+    previous_best = out_dir / BEST_CHECKPOINT
+    result = TrainResult(step=start_step, last_checkpoint=None,
+                         best_checkpoint=previous_best if resume and previous_best.is_file()
+                         else None)
     bar = tqdm(total=cfg.steps, initial=start_step, disable=not (is_main and cfg.progress_bar),
                dynamic_ncols=True, desc=cfg.name)
     step_times: list[float] = []
