@@ -10,8 +10,8 @@ metadata:
     app.kubernetes.io/component: grasp-service
 data:
   # Backpressure, sized for the 2 CPUs each pod is given (OPERATIONS.md, "Sizing"):
-  # one inference per core, a short queue, beyond it an immediate 503 + Retry-After
-  # so the robot's client retries on another replica instead of piling up here.
+  # at most one inference per core, a short queue, beyond it an immediate 503 +
+  # Retry-After so the robot's client retries on another replica instead of piling up.
   SUCTION_GRASP_MAX_INFLIGHT: "2"
   SUCTION_GRASP_MAX_QUEUE: "4"
   SUCTION_GRASP_REQUEST_TIMEOUT_S: "10"
