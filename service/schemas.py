@@ -34,10 +34,22 @@ IDENTITY_4X4: list[list[float]] = [
 ]
 
 
+#: Largest coordinate, metres, accepted anywhere in a request. A robot cell is far
+#: smaller; the bound keeps squared distances and products finite in float64.
+MAX_COORDINATE_M = 1.0e4
+
+
 def _require_finite(values: list[float], name: str) -> None:
     for value in values:
         if not math.isfinite(value):
             raise ValueError(f"{name} must be finite, got {value!r}")
+
+
+def _require_coordinates(values: list[float], name: str) -> None:
+    _require_finite(values, name)
+    for value in values:
+        if abs(value) > MAX_COORDINATE_M:
+            raise ValueError(f"{name} must be within ±{MAX_COORDINATE_M:g} m, got {value!r}")
 
 
 class _Request(BaseModel):
@@ -107,8 +119,8 @@ class Workspace(_Request):
 
     @model_validator(mode="after")
     def _ordered(self) -> Workspace:
-        _require_finite(self.min, "workspace.min")
-        _require_finite(self.max, "workspace.max")
+        _require_coordinates(self.min, "workspace.min")
+        _require_coordinates(self.max, "workspace.max")
         if any(lo >= hi for lo, hi in zip(self.min, self.max, strict=True)):
             raise ValueError("workspace.min must be below workspace.max on every axis")
         return self
@@ -123,7 +135,7 @@ class ExcludeRegion(_Request):
     @field_validator("position")
     @classmethod
     def _finite(cls, value: list[float]) -> list[float]:
-        _require_finite(value, "position")
+        _require_coordinates(value, "position")
         return value
 
 
@@ -170,6 +182,8 @@ class PredictOptions(_Request):
     def _finite_matrix(cls, value: list[list[float]]) -> list[list[float]]:
         for row in value:
             _require_finite(row, "camera_to_base")
+        translation = [row[3] for row in value[:3]]
+        _require_coordinates(translation, "camera_to_base translation")
         return value
 
     @field_validator("depth_range")

@@ -21,7 +21,11 @@ def excluded_mask(positions_m: np.ndarray, exclude: Sequence[ExcludeSphere]) -> 
     out = np.zeros(len(positions), dtype=bool)
     for sphere in exclude:
         centre = np.asarray(sphere.center_base_m, dtype=np.float64).reshape(3)
-        out |= np.sum((positions - centre) ** 2, axis=1) <= sphere.radius_m**2
+        offsets = positions - centre
+        # Only points inside the sphere's bounding box are squared: a far-away centre
+        # (any finite coordinate is schema-valid) must not overflow.
+        near = np.all(np.abs(offsets) <= sphere.radius_m, axis=1)
+        out[near] |= np.sum(offsets[near] ** 2, axis=1) <= sphere.radius_m**2
     return out
 
 

@@ -293,13 +293,8 @@ def test_huge_approach_axis_is_not_a_server_error(asgi_responses):
     assert response.status_code < 500, response.text
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="found by the decodable fuzz run: pose.ranking.excluded_mask squares distances "
-    "to exclude positions near 1e200 (schema-valid) and overflows: a 500 under "
-    "warnings-as-errors (the answer is right otherwise). Remove this mark once fixed.",
-)
 def test_far_exclude_region_is_not_a_server_error(asgi_responses):
+    # Found by the decodable fuzz run: squaring distances to a centre near 1e200 overflowed.
     body = dict(_plane_request(), exclude=[{"position": [2.3e217, 0.0, 0.0], "radius": 1.0}])
     (response,) = asgi_responses(_app(), [("POST", "/v1/predict", {"json": body})])
     assert response.status_code < 500, response.text

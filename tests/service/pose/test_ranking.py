@@ -6,7 +6,7 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from service.pose.ranking import rank_grasps
+from service.pose.ranking import excluded_mask, rank_grasps
 from service.types import ExcludeSphere
 
 RNG = np.random.default_rng(0)
@@ -69,3 +69,10 @@ def test_nothing_left_gives_an_empty_ranking() -> None:
     idx = rank_grasps(POS, APP, SCORES, top_k=5,
                       exclude=(ExcludeSphere(center_base_m=np.zeros(3), radius_m=5.0),))
     assert idx.shape == (0,)
+
+
+def test_excluded_mask_ignores_a_sphere_far_beyond_float_range_of_squares():
+    positions = np.array([[0.0, 0.0, 0.5], [0.1, 0.0, 0.5]])
+    far = ExcludeSphere(center_base_m=np.array([2.3e217, 0.0, 0.0]), radius_m=1.0)
+    near = ExcludeSphere(center_base_m=np.array([0.1, 0.0, 0.5]), radius_m=0.01)
+    assert excluded_mask(positions, [far, near]).tolist() == [False, True]
