@@ -62,6 +62,8 @@ PARITY_TOLERANCE = 1e-4
 DEFAULT_PARITY_SCENES = 8
 #: Seed of the parity check's scene choice and FPS starts (reproducible exports).
 PARITY_SEED = 20261214
+#: Permissions of the written bundle files (rw-r--r--).
+BUNDLE_FILE_MODE = 0o644
 #: Name given to exported models unless the caller names them.
 DEFAULT_MODEL_NAME = "suction-pointnet2"
 
@@ -506,6 +508,8 @@ def write_bundle(out_dir: Path, graph: ExportedGraph, manifest: Manifest, card: 
         fd, tmp = tempfile.mkstemp(dir=out_dir, prefix=f".{name}.")
         with os.fdopen(fd, "wb") as handle:
             handle.write(payload)
+        # mkstemp makes the file private; a bundle is read by whatever user serves it.
+        os.chmod(tmp, BUNDLE_FILE_MODE)
         os.replace(tmp, out_dir / name)
     written = sha256_file(out_dir / MODEL_FILE)
     if written != manifest.sha256:

@@ -83,6 +83,7 @@ def test_export_writes_one_self_describing_file(tiny_net, tiny_info, tmp_path):
     assert manifest.metrics == {"val.f1": 0.5}
     on_disk = Manifest.from_json((tmp_path / "bundle" / MANIFEST_FILE).read_text())
     assert on_disk == manifest
+    assert all((tmp_path / "bundle" / name).stat().st_mode & 0o777 == 0o644 for name in files)
     card = (tmp_path / "bundle" / MODEL_CARD_FILE).read_text()
     assert manifest.sha256 in card and "Held-out metrics" in card
 
