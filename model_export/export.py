@@ -116,6 +116,7 @@ class ExportInputs:
     name: str = DEFAULT_MODEL_NAME
     version: str | None = None
     metrics: dict[str, float] = field(default_factory=dict)
+    metrics_source: str | None = None
     baseline_metrics: dict[str, float] = field(default_factory=dict)
     dataset_card_sha256: str | None = None
     dataset_description: str = "synthetic parity clouds only (no dataset given)"
@@ -394,6 +395,7 @@ def build_manifest(graph: ExportedGraph, parity: ParityReport, info: ExportInput
         training_config_sha256=canonical_json_sha256(info.training_config),
         dataset_card_sha256=info.dataset_card_sha256,
         metrics=info.metrics,
+        metrics_source=info.metrics_source,
         baseline_metrics=info.baseline_metrics,
         opset=graph.opset,
         onnxruntime_version=ort.__version__,
@@ -460,6 +462,8 @@ def render_model_card(manifest: Manifest, dataset_description: str) -> str:
     else:
         lines.append("- no training facts were recorded in the checkpoint")
     lines += ["", "## Held-out metrics", ""]
+    if manifest.metrics and manifest.metrics_source:
+        lines += [f"From {manifest.metrics_source}.", ""]
     if manifest.metrics:
         lines += ["| metric | this model | analytic policy |", "|---|---|---|"]
         lines += [f"| {key} | {_fmt(value)} | {_baseline_value(manifest, key)} |"
@@ -750,11 +754,16 @@ def export_checkpoint(
         checkpoint_path.parent, EVALUATION_FILES)
     metrics: dict[str, float] = {}
     baseline: dict[str, float] = {}
+    metrics_source: str | None = None
     if evaluation_file is not None:
-        metrics, baseline = evaluation_metrics(
-            json.loads(evaluation_file.read_text(encoding="utf-8")), cfg.name)
+        evaluation = json.loads(evaluation_file.read_text(encoding="utf-8"))
+        metrics, baseline = evaluation_metrics(evaluation, cfg.name)
+        metrics_source = (f"`{evaluation_file.name}` (model_export.evaluate, split "
+                          f"`{evaluation.get('split', '?')}`)")
     elif isinstance(checkpoint.get("metrics"), dict):
         metrics = numeric_metrics(checkpoint["metrics"], "val.")
+        metrics_source = (f"the checkpoint's last validation pass (split `{cfg.data.val_split}`, "
+                          f"step {checkpoint.get('step', '?')}); no evaluation file was found")
     label_threshold = (card or {}).get("positive_threshold", checkpoint.get("quality_threshold"))
 
     info = ExportInputs(
@@ -767,6 +776,7 @@ def export_checkpoint(
         name=name,
         version=version,
         metrics=metrics,
+        metrics_source=metrics_source,
         baseline_metrics=baseline,
         dataset_card_sha256=card_sha,
         dataset_description=_describe_dataset(card, root, split),

@@ -116,6 +116,10 @@ class Manifest(_Strict):
     training_config_sha256: str
     dataset_card_sha256: str | None = None
     metrics: dict[str, float] = Field(default_factory=dict)
+    metrics_source: str | None = Field(
+        default=None, description="Where ``metrics`` come from (evaluation file and split, "
+        "or the checkpoint's last validation)."
+    )
     baseline_metrics: dict[str, float] = Field(
         default_factory=dict,
         description="The analytic policy's metrics on the same evaluation split, for comparison.",

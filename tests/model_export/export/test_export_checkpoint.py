@@ -35,6 +35,7 @@ def test_export_checkpoint_records_config_metrics_and_training(small_checkpoint,
     assert manifest.cup_radius_m == 0.012 and manifest.label_quality_threshold == 0.5
     card = (tmp_path / "bundle" / "MODEL_CARD.md").read_text()
     assert "| test.classifier.f1 | 0.42 | 0.3 |" in card
+    assert "split `test`" in manifest.metrics_source
     assert "| test.sampler.coverage | 0.6 | - |" in card
     assert manifest.training["step"] == 8 and manifest.training["checkpoint"] == "checkpoint.pt"
     assert manifest.parity.source == "synthetic" and manifest.parity.sample_indices_equal
