@@ -456,8 +456,8 @@ def render_model_card(manifest: Manifest, dataset_description: str) -> str:
     if manifest.training:
         wall_s = manifest.training.get("wall_time_s")
         if isinstance(wall_s, int | float):
-            lines.append(f"- training time: {wall_s / 60.0:.1f} min of wall clock on this "
-                         "project's CPU machine")
+            lines.append(f"- training time: {wall_s / 60.0:.1f} min on this project's 2-core "
+                         "CPU machine (the trainer's `wall_time_s`)")
         lines += [f"- {key}: {_fmt(value)}" for key, value in sorted(manifest.training.items())]
     else:
         lines.append("- no training facts were recorded in the checkpoint")
