@@ -463,7 +463,10 @@ def render_model_card(manifest: Manifest, dataset_description: str) -> str:
         lines.append("- no training facts were recorded in the checkpoint")
     lines += ["", "## Held-out metrics", ""]
     if manifest.metrics and manifest.metrics_source:
-        lines += [f"From {manifest.metrics_source}.", ""]
+        lines += [f"From {manifest.metrics_source}. The service answers with the sampler's "
+                  "picks (the `sampler` rows); `classifier` rows rank every point by its own "
+                  "score; the analytic policy is the service's geometric scorer on the same "
+                  "scenes.", ""]
     if manifest.metrics:
         lines += ["| metric | this model | analytic policy |", "|---|---|---|"]
         lines += [f"| {key} | {_fmt(value)} | {_baseline_value(manifest, key)} |"
