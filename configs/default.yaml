@@ -10,8 +10,11 @@ backbone:
   stem_widths: [32]
   levels:
     - {num_centroids: 512, radii_m: [0.02, 0.04], num_samples: [16, 32], mlp_widths: [32, 64]}
-    - {num_centroids: 128, radii_m: [0.04, 0.08], num_samples: [16, 32], mlp_widths: [64, 128]}
-  fp_widths: [[128, 128], [128, 64]]
+    - {num_centroids: 128, radii_m: [0.05, 0.1], num_samples: [16, 32], mlp_widths: [64, 128]}
+    # Object scale: the wrench term depends on where the whole object's centre of mass
+    # lies, so the deepest level must see objects up to 30 cm across.
+    - {num_centroids: 32, radii_m: [0.15, 0.3], num_samples: [16, 32], mlp_widths: [128, 128]}
+  fp_widths: [[128, 128], [128, 128], [128, 64]]
   interpolation_k: 3
 classifier: {hidden_widths: [64, 32], decision_threshold: 0.5}
 selection:

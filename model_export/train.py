@@ -62,7 +62,7 @@ BEST_CHECKPOINT = "best.pt"
 #: Independent random streams drawn per (step, rank).
 BATCH_STREAM, NOISE_STREAM = 0, 1
 #: Validation metric that picks best.pt.
-BEST_METRIC = "classifier_f1"
+BEST_METRIC = "classifier_average_precision"
 
 
 @dataclass
