@@ -54,7 +54,9 @@ class ServiceUnavailableError(GraspServiceError):
     code = "unavailable"
     status_code = 503
 
-    def __init__(self, message: str, *, retry_after_s: float = 1.0, code: str | None = None) -> None:
+    def __init__(
+        self, message: str, *, retry_after_s: float = 1.0, code: str | None = None
+    ) -> None:
         super().__init__(message)
         self.retry_after_s = retry_after_s
         if code is not None:

@@ -75,7 +75,8 @@ class DepthImage(_Request):
         default=DEFAULT_DEPTH_SCALE,
         gt=0.0,
         le=1.0,
-        description="Metres per unit for uint16 depth (0.001 = millimetres). float32 depth is metres.",
+        description="Metres per unit for uint16 depth (0.001 = millimetres). "
+        "float32 depth is metres.",
     )
     dtype: Literal["uint16", "float32"] | None = Field(
         default=None, description="Element type of 'raw' data (little-endian)."
@@ -148,18 +149,21 @@ class PredictOptions(_Request):
     intrinsics: Intrinsics
     camera_to_base: Matrix4 = Field(
         default_factory=lambda: [row[:] for row in IDENTITY_4X4],
-        description="4x4 rigid transform, p_base = T @ p_camera. Identity: answer in the camera frame.",
+        description="4x4 rigid transform, p_base = T @ p_camera. "
+        "Identity: answer in the camera frame.",
     )
     top_k: int = Field(default=DEFAULT_TOP_K, ge=1, le=MAX_TOP_K)
     policy: Literal["learned", "analytic"] | None = Field(
-        default=None, description="Absent: the server's default ('learned' whenever a model is loaded)."
+        default=None,
+        description="Absent: the server's default ('learned' whenever a model is loaded).",
     )
     model: str | None = Field(
         default=None, description="Name of a loaded model to use for the learned policy."
     )
     mask: str | None = Field(
         default=None,
-        description="ROI image (PNG or NPY, base64), same size as the depth; nonzero = may be grasped.",
+        description="ROI image (PNG or NPY, base64), same size as the depth; "
+        "nonzero = may be grasped.",
     )
     workspace: Workspace | None = None
     depth_range: Annotated[list[float], Field(min_length=2, max_length=2)] | None = Field(
