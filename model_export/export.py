@@ -127,8 +127,24 @@ class ExportInputs:
 # --------------------------------------------------------------------------- export
 
 
+def _strip_source_locations(graph: Any) -> None:
+    """Drop the exporter's per-node debugging metadata (Python stack traces with the
+    absolute paths of the machine that exported it) from ``graph`` (a GraphProto or
+    FunctionProto) and its subgraphs. It does not affect computation, and a shipped
+    model must not carry it."""
+    for node in graph.node:
+        del node.metadata_props[:]
+        node.doc_string = ""
+        for attribute in node.attribute:
+            if attribute.HasField("g"):
+                _strip_source_locations(attribute.g)
+            for subgraph in attribute.graphs:
+                _strip_source_locations(subgraph)
+
+
 def _single_file_model_bytes(program: Any) -> bytes:
-    """Serialise an ``ONNXProgram`` with every initializer inside the ModelProto."""
+    """Serialise an ``ONNXProgram`` with every initializer inside the ModelProto and
+    without the exporter's source-location metadata."""
     proto = program.model_proto
     for initializer in proto.graph.initializer:
         if initializer.data_location == initializer.EXTERNAL:
@@ -136,6 +152,9 @@ def _single_file_model_bytes(program: Any) -> bytes:
                 f"initializer {initializer.name!r} is stored externally; "
                 "the bundle must be one file"
             )
+    _strip_source_locations(proto.graph)
+    for function in proto.functions:
+        _strip_source_locations(function)
     return proto.SerializeToString()
 
 

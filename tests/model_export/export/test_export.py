@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -86,6 +87,13 @@ def test_export_writes_one_self_describing_file(tiny_net, tiny_info, tmp_path):
     assert all((tmp_path / "bundle" / name).stat().st_mode & 0o777 == 0o644 for name in files)
     card = (tmp_path / "bundle" / MODEL_CARD_FILE).read_text()
     assert manifest.sha256 in card and "Held-out metrics" in card
+
+
+def test_exported_model_carries_no_source_paths_of_the_exporting_machine(tiny_net):
+    graph = export_graph(tiny_net, TINY_POINTS)
+    repo_root = str(Path(__file__).resolve().parents[3]).encode()
+    assert repo_root not in graph.onnx_bytes
+    assert b"stack_trace" not in graph.onnx_bytes
 
 
 def test_exported_graph_matches_torch_on_fixed_scenes(tiny_net):
