@@ -10,10 +10,11 @@ its checkpoint (where ``suction-grasp export`` picks it up).
 from __future__ import annotations
 
 import argparse
-import logging
 import sys
 from pathlib import Path
 from typing import Any
+
+from model_export.commands import register_command, standalone_main
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -40,22 +41,14 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def register(subparsers: Any) -> None:
+def register(subparsers: Any) -> argparse.ArgumentParser:
     """Add the ``evaluate`` subcommand (entry point of the ``suction_grasp.commands`` group)."""
-    parser = subparsers.add_parser("evaluate", help="evaluate trained checkpoints",
-                                   description=__doc__,
-                                   formatter_class=argparse.RawDescriptionHelpFormatter)
-    add_arguments(parser)
-    parser.set_defaults(func=run)
+    return register_command(subparsers, "evaluate", "evaluate trained checkpoints", __doc__,
+                            add_arguments, run)
 
 
 def main(argv: list[str] | None = None) -> int:
-    logging.basicConfig(level=logging.INFO,
-                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    parser = argparse.ArgumentParser(prog="suction-grasp evaluate", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
-    add_arguments(parser)
-    return run(parser.parse_args(argv))
+    return standalone_main("suction-grasp evaluate", __doc__, add_arguments, run, argv)
 
 
 if __name__ == "__main__":

@@ -17,7 +17,9 @@ import logging
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
+from model_export.commands import register_command, standalone_main
 from model_export.dataset.card import build_card
 from model_export.dataset.generate import SynthConfig
 from model_export.dataset.writer import run_synth
@@ -101,21 +103,15 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def register(subparsers) -> argparse.ArgumentParser:
-    """Add the ``synth`` subcommand to a ``suction-grasp`` subparsers object."""
-    parser = subparsers.add_parser("synth", help="generate a labelled synthetic dataset",
-                                   description=__doc__,
-                                   formatter_class=argparse.RawDescriptionHelpFormatter)
-    add_arguments(parser)
-    parser.set_defaults(func=run)
-    return parser
+def register(subparsers: Any) -> argparse.ArgumentParser:
+    """Add the ``synth`` subcommand (entry point of the ``suction_grasp.commands`` group)."""
+    return register_command(subparsers, "synth", "generate a labelled synthetic dataset", __doc__,
+                            add_arguments, run)
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m model_export.synth_cli", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
-    add_arguments(parser)
-    return run(parser.parse_args(argv))
+    return standalone_main("python -m model_export.synth_cli", __doc__, add_arguments, run,
+                           argv, configure_logging=False)
 
 
 if __name__ == "__main__":

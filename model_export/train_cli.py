@@ -16,6 +16,7 @@ from typing import Any
 
 import yaml
 
+from model_export.commands import register_command, standalone_main
 from model_export.config import load_config
 
 logger = logging.getLogger(__name__)
@@ -65,22 +66,14 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def register(subparsers: Any) -> None:
+def register(subparsers: Any) -> argparse.ArgumentParser:
     """Add the ``train`` subcommand (entry point of the ``suction_grasp.commands`` group)."""
-    parser = subparsers.add_parser("train", help="train the grasp networks",
-                                   description=__doc__,
-                                   formatter_class=argparse.RawDescriptionHelpFormatter)
-    add_arguments(parser)
-    parser.set_defaults(func=run)
+    return register_command(subparsers, "train", "train the grasp networks", __doc__,
+                            add_arguments, run)
 
 
 def main(argv: list[str] | None = None) -> int:
-    logging.basicConfig(level=logging.INFO,
-                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    parser = argparse.ArgumentParser(prog="suction-grasp train", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
-    add_arguments(parser)
-    return run(parser.parse_args(argv))
+    return standalone_main("suction-grasp train", __doc__, add_arguments, run, argv)
 
 
 if __name__ == "__main__":
