@@ -195,6 +195,17 @@ def _split_options(options: Mapping[str, Any]) -> tuple[dict[str, Any], Any]:
     return predict_options, predict_options.pop("exclude", None)
 
 
+def _start_walk(predict_options: dict[str, Any], exclude_radius_m: float, max_attempts: int,
+                max_requests: int | None, reask_after_each_failure: bool
+                ) -> tuple[dict[str, Any], FallbackWalker]:
+    """The remaining predict options and a walker seeded with the caller's ``exclude``."""
+    options, exclude = _split_options(predict_options)
+    walker = FallbackWalker(exclude_radius_m=exclude_radius_m, max_attempts=max_attempts,
+                            max_requests=max_requests,
+                            reask_after_each_failure=reask_after_each_failure, exclude=exclude)
+    return options, walker
+
+
 def pick_with_fallback(
     client: GraspClient,
     depth: Any,
@@ -224,14 +235,8 @@ def pick_with_fallback(
             the rest of the list first.
         **predict_options: further ``predict`` options (``top_k``, ``exclude``, ...).
     """
-    predict_options, exclude = _split_options(predict_options)
-    walker = FallbackWalker(
-        exclude_radius_m=exclude_radius_m,
-        max_attempts=max_attempts,
-        max_requests=max_requests,
-        reask_after_each_failure=reask_after_each_failure,
-        exclude=exclude,
-    )
+    predict_options, walker = _start_walk(predict_options, exclude_radius_m, max_attempts,
+                                          max_requests, reask_after_each_failure)
     while True:
         if walker.needs_prediction():
             frame = depth() if callable(depth) else depth
@@ -271,14 +276,8 @@ async def apick_with_fallback(
 
     ``try_pick`` and a callable ``depth`` may be plain functions or coroutines.
     """
-    predict_options, exclude = _split_options(predict_options)
-    walker = FallbackWalker(
-        exclude_radius_m=exclude_radius_m,
-        max_attempts=max_attempts,
-        max_requests=max_requests,
-        reask_after_each_failure=reask_after_each_failure,
-        exclude=exclude,
-    )
+    predict_options, walker = _start_walk(predict_options, exclude_radius_m, max_attempts,
+                                          max_requests, reask_after_each_failure)
     while True:
         if walker.needs_prediction():
             frame = await _resolve(depth()) if callable(depth) else depth

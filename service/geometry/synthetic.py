@@ -94,6 +94,20 @@ def _hit_cylinder(origin: np.ndarray, dirs: np.ndarray, cyl: Cylinder) -> np.nda
     return np.minimum(best, np.where(cap_ok, t_cap, np.inf))
 
 
+def random_rigid_transform(rng: np.random.Generator, max_translation_m: float = 2.0
+                           ) -> np.ndarray:
+    """A random proper rigid transform (4, 4) float64: a uniformly random rotation
+    (det +1) and a translation uniform in ±``max_translation_m`` on each axis."""
+    q, r = np.linalg.qr(rng.normal(size=(3, 3)))
+    q = q * np.sign(np.diag(r))
+    if np.linalg.det(q) < 0:
+        q[:, 0] = -q[:, 0]
+    T = np.eye(4)
+    T[:3, :3] = q
+    T[:3, 3] = rng.uniform(-max_translation_m, max_translation_m, 3)
+    return T
+
+
 def render_depth(
     scene: Scene, intrinsics: CameraIntrinsics, T_base_cam: np.ndarray
 ) -> np.ndarray:

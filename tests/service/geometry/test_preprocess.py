@@ -10,7 +10,12 @@ from hypothesis import strategies as st
 from service.errors import InvalidFieldError
 from service.geometry.camera import CameraIntrinsics
 from service.geometry.preprocess import PreprocessParams, preprocess, sample_network_input
-from service.geometry.synthetic import box_and_cylinder_scene, look_at, render_depth
+from service.geometry.synthetic import (
+    box_and_cylinder_scene,
+    look_at,
+    random_rigid_transform,
+    render_depth,
+)
 
 INTR = CameraIntrinsics(fx=160.0, fy=160.0, cx=79.5, cy=59.5, width=160, height=120)
 T_SCENE = look_at([0.05, -0.35, 0.65], [0.02, 0.02, 0.0])
@@ -19,15 +24,7 @@ PARAMS = PreprocessParams(voxel_size_m=0.006)
 
 
 def random_rigid(seed: int) -> np.ndarray:
-    rng = np.random.default_rng(seed)
-    q, r = np.linalg.qr(rng.normal(size=(3, 3)))
-    q = q * np.sign(np.diag(r))
-    if np.linalg.det(q) < 0:
-        q[:, 0] = -q[:, 0]
-    T = np.eye(4)
-    T[:3, :3] = q
-    T[:3, 3] = rng.uniform(-2, 2, 3)
-    return T
+    return random_rigid_transform(np.random.default_rng(seed))
 
 
 def test_identity_extrinsics_give_a_camera_frame_cloud() -> None:

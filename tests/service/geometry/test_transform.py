@@ -8,6 +8,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from service.errors import InvalidFieldError
+from service.geometry.synthetic import random_rigid_transform
 from service.geometry.transform import (
     invert_rigid,
     is_identity,
@@ -18,15 +19,7 @@ from service.geometry.transform import (
 
 
 def random_rigid(seed: int) -> np.ndarray:
-    rng = np.random.default_rng(seed)
-    q, r = np.linalg.qr(rng.normal(size=(3, 3)))
-    q = q * np.sign(np.diag(r))
-    if np.linalg.det(q) < 0:
-        q[:, 0] = -q[:, 0]
-    T = np.eye(4)
-    T[:3, :3] = q
-    T[:3, 3] = rng.uniform(-2, 2, 3)
-    return T
+    return random_rigid_transform(np.random.default_rng(seed))
 
 
 @settings(max_examples=50, deadline=None)
