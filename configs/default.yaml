@@ -5,15 +5,15 @@ seed: 0
 output_dir: runs/selection
 sampler: selection
 backbone:
-  num_points: 2048
+  num_points: 1024
   use_normals: true
   stem_widths: [32]
   levels:
-    - {num_centroids: 512, radii_m: [0.02, 0.04], num_samples: [16, 32], mlp_widths: [32, 64]}
-    - {num_centroids: 128, radii_m: [0.05, 0.1], num_samples: [16, 32], mlp_widths: [64, 128]}
+    - {num_centroids: 256, radii_m: [0.02, 0.04], num_samples: [16, 32], mlp_widths: [32, 64]}
+    - {num_centroids: 64, radii_m: [0.05, 0.1], num_samples: [16, 32], mlp_widths: [64, 128]}
     # Object scale: the wrench term depends on where the whole object's centre of mass
     # lies, so the deepest level must see objects up to 30 cm across.
-    - {num_centroids: 32, radii_m: [0.15, 0.3], num_samples: [16, 32], mlp_widths: [128, 128]}
+    - {num_centroids: 16, radii_m: [0.15, 0.3], num_samples: [16, 32], mlp_widths: [128, 128]}
   fp_widths: [[128, 128], [128, 128], [128, 64]]
   interpolation_k: 3
 classifier: {hidden_widths: [64, 32], decision_threshold: 0.5}
@@ -43,6 +43,8 @@ single_point:
   candidates_per_scene: 16
 loss:
   positive_class_weight: 4.0
+  # The graded label quality as a soft target beside the thresholded labels.
+  quality_weight: 1.0
   top_m: 5
   top_m_weight: 1.0
   distance_scale_m: 0.02
@@ -55,7 +57,7 @@ optim:
   grad_clip_norm: 5.0
 data:
   kind: shards
-  root: data/scenes
+  root: data/scenes2
   train_split: train
   val_split: val
   augment_rotate_z: true

@@ -130,6 +130,9 @@ class LossConfig(_Strict):
     """Weights of the loss terms (``model_export.losses``)."""
 
     positive_class_weight: float = Field(default=2.0, gt=0.0)
+    #: Weight of the soft-target term: binary cross-entropy of the classifier's positive
+    #: probability against the continuous label quality (0 = off).
+    quality_weight: float = Field(default=0.0, ge=0.0)
     top_m: int = Field(default=5, gt=0)
     top_m_weight: float = Field(default=1.0, ge=0.0)
     #: Squared distances in the MSE terms are divided by this length squared.
@@ -159,6 +162,9 @@ class DataConfig(_Strict):
     kind: Literal["shards", "procedural"] = "shards"
     #: Shard root, relative to the working directory (kind = shards).
     root: str = "data/scenes"
+    #: Further shard roots made with the same settings (preprocessing, points, label
+    #: threshold); every split reads the scenes of ``root`` then of each of these.
+    extra_roots: list[str] = Field(default_factory=list)
     train_split: str = "train"
     val_split: str = "val"
     #: Procedural scenes (kind = procedural).

@@ -42,6 +42,14 @@ def classification_loss(logits: Tensor, labels: Tensor, positive_weight: float) 
     return functional.cross_entropy(logits.reshape(-1, 2), labels.reshape(-1).long(), weight=weight)
 
 
+def quality_loss(logits: Tensor, quality: Tensor) -> Tensor:
+    """Binary cross-entropy of the positive probability against the label quality as a
+    soft target; logits (B, N, 2), quality (B, N) in [0, 1]. Every point's graded
+    quality, not only which side of the threshold it falls, reaches the classifier."""
+    margin = logits[..., 1] - logits[..., 0]
+    return functional.binary_cross_entropy_with_logits(margin, quality.clamp(0.0, 1.0))
+
+
 def masked_min_sq_distance(queries: Tensor, points: Tensor, mask: Tensor) -> Tensor:
     """Squared distance from each query to its nearest *masked-in* point.
 
@@ -153,6 +161,9 @@ def total_loss(outputs: TrainOutputs, quality: Tensor, labels: Tensor, cfg: Trai
     terms: dict[str, Tensor] = {}
     terms["ce"] = classification_loss(outputs.logits, labels, w.positive_class_weight)
     loss = terms["ce"]
+    if w.quality_weight > 0:
+        terms["quality"] = quality_loss(outputs.logits, quality)
+        loss = loss + w.quality_weight * terms["quality"]
     if w.top_m_weight > 0:
         terms["top_m"] = top_m_loss(outputs.logits, xyz, best_point_mask(quality), w.top_m,
                                     w.distance_scale_m)

@@ -2,6 +2,8 @@
 
     suction-grasp synth --out DIR --scenes N --seed S [--kind single|clutter|mixed]
                         [--shard I/N] [--preview] [--workers W] [--meshes DIR]
+                        [--points N] [--pixel-stride K] [--voxel M] [--outliers METHOD]
+                        [--support-removal M]
     suction-grasp synth --merge DIR
 
 Registered through the ``suction_grasp.commands`` entry-point group
@@ -26,7 +28,7 @@ from model_export.dataset.writer import run_synth
 from model_export.labels.labeller import DEFAULT_POSITIVE_THRESHOLD
 from model_export.objects.meshes import DEFAULT_MESH_DIR
 from model_export.scenes.scene import KINDS
-from service.geometry.preprocess import PreprocessParams
+from service.geometry.preprocess import OUTLIER_METHODS, PreprocessParams
 from service.types import DEFAULT_CUP_RADIUS_M
 
 logger = logging.getLogger(__name__)
@@ -57,6 +59,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "absent = procedural objects only")
     parser.add_argument("--points", type=int, default=PreprocessParams().num_points,
                         help="network input points per scene")
+    defaults = PreprocessParams()
+    parser.add_argument("--pixel-stride", type=int, default=defaults.pixel_stride,
+                        help="back-project every k-th pixel (preprocessing)")
+    parser.add_argument("--voxel", type=float, default=defaults.voxel_size_m,
+                        help="voxel edge of the downsampling grid, metres (0: none)")
+    parser.add_argument("--outliers", choices=OUTLIER_METHODS, default=defaults.outlier_method,
+                        help="outlier removal of the preprocessing")
+    parser.add_argument("--support-removal", type=float, default=defaults.support_removal_m,
+                        metavar="M", help="drop the support plane and points less than M "
+                        "metres above it (0: keep it)")
     parser.add_argument("--cup-radius", type=float, default=DEFAULT_CUP_RADIUS_M,
                         help="suction cup radius, metres")
     parser.add_argument("--threshold", type=float, default=DEFAULT_POSITIVE_THRESHOLD,
@@ -88,7 +100,9 @@ def run(args: argparse.Namespace) -> int:
         num_points=args.points,
         cup_radius_m=args.cup_radius,
         positive_threshold=args.threshold,
-        preprocess=PreprocessParams(num_points=args.points),
+        preprocess=PreprocessParams(num_points=args.points, pixel_stride=args.pixel_stride,
+                                    voxel_size_m=args.voxel, outlier_method=args.outliers,
+                                    support_removal_m=args.support_removal),
         scenes_per_shard=args.scenes_per_shard,
         image_width=args.image_width,
     )

@@ -294,12 +294,44 @@ class CachedPoints:
         return slim
 
 
+#: Card entries that must agree for datasets to be read as one.
+SHARED_CARD_KEYS = ("num_points", "positive_threshold", "cup_radius_m", "preprocess")
+
+
+class ConcatScenes:
+    """Several sources read as one, in order; the card is the first's, and the sources
+    must agree on ``SHARED_CARD_KEYS`` (a model is trained for one preprocessing)."""
+
+    def __init__(self, sources: Sequence[SceneSource]) -> None:
+        if not sources:
+            raise ValueError("no scene source")
+        first = sources[0].card
+        for other in sources[1:]:
+            for key in SHARED_CARD_KEYS:
+                if other.card.get(key) != first.get(key):
+                    raise ValueError(f"datasets differ in {key!r}: {first.get(key)!r} vs "
+                                     f"{other.card.get(key)!r}")
+        self.sources = list(sources)
+        self.card = first
+        self._offsets = np.cumsum([0] + [len(s) for s in self.sources])
+
+    def __len__(self) -> int:
+        return int(self._offsets[-1])
+
+    def __getitem__(self, i: int) -> SceneLike:
+        if not 0 <= i < len(self):
+            raise IndexError(i)
+        k = int(np.searchsorted(self._offsets, i, side="right")) - 1
+        return self.sources[k][i - int(self._offsets[k])]
+
+
 #: Seed offsets keeping procedural train, validation and test scenes disjoint.
 PROCEDURAL_SPLIT_SEEDS = {"train": 0, "val": 1, "test": 2}
 
 
 def open_source(cfg: TrainConfig, split: str, root: str | None = None) -> SceneSource:
-    """The scenes of ``split``: the data engine's shards or procedural boxes."""
+    """The scenes of ``split``: the data engine's shards (``root``, or the config's
+    ``data.root`` and ``data.extra_roots``) or procedural boxes."""
     data = cfg.data
     if data.kind == "procedural":
         count = data.procedural_train_scenes if split == "train" else data.procedural_val_scenes
@@ -307,7 +339,9 @@ def open_source(cfg: TrainConfig, split: str, root: str | None = None) -> SceneS
                                 seed=cfg.seed * 1000 + PROCEDURAL_SPLIT_SEEDS.get(split, 3))
     from model_export.dataset.loader import ShardDataset
 
-    source = ShardDataset(root or data.root, split)
+    roots = [root] if root else [data.root, *data.extra_roots]
+    sources = [ShardDataset(r, split) for r in roots]
+    source: SceneSource = sources[0] if len(sources) == 1 else ConcatScenes(sources)
     n = int(source.card.get("num_points", cfg.backbone.num_points))
     if n != cfg.backbone.num_points:
         raise ValueError(f"the dataset has {n} points per scene, the network expects "

@@ -13,6 +13,11 @@ Design choices that make export and CPU speed work:
 * The cloud is centred on its mean inside the graph, so callers feed raw base-frame
   points; all geometry below works on the centred cloud (small coordinates keep the
   ``|a|^2 + |b|^2 - 2ab`` distances accurate in float32).
+* A neighbour's pooled features are scaled by a weight that falls from 1 to 0 over
+  the outer band of the ball (``ball_edge_weights``, from the exact gathered offsets),
+  so the output is continuous in the points: a neighbour that float32 rounding puts
+  just inside or just outside the ball (torch and onnxruntime round the distance
+  matrix differently) changes the result by a rounding error, not by a whole feature.
 * Epsilons are >= 1e-6: torch 2.13's dynamo exporter deletes added constants <= 1e-8.
 """
 
@@ -28,6 +33,9 @@ from model_export.config import BackboneConfig, SetAbstractionConfig
 #: Added to squared distances before inverting them in the interpolation, m^2.
 #: (1 mm)^2: a point closer than this to a coarse point takes that point's feature.
 INTERPOLATION_EPS_M2 = 1e-6
+#: Neighbours beyond this fraction of a ball's radius are faded out linearly in the
+#: squared distance, reaching weight 0 at the radius.
+BALL_EDGE_START = 0.8
 
 
 def square_distance_unclamped(a: Tensor, b: Tensor) -> Tensor:
@@ -111,6 +119,16 @@ def multi_ball_query(centroids: Tensor, points: Tensor, radii_m: Sequence[float]
     return out
 
 
+def ball_edge_weights(offsets_m: Tensor, radius_m: float) -> Tensor:
+    """(..., 3) neighbour-minus-centroid offsets -> (..., 1) weights in [0, 1]: 1 inside
+    ``BALL_EDGE_START`` of the radius, falling linearly in the squared distance to 0
+    at the radius. Computed from the exact offsets, not the distance matrix."""
+    sq = (offsets_m * offsets_m).sum(dim=-1, keepdim=True)
+    inner = (BALL_EDGE_START * radius_m) ** 2
+    outer = radius_m * radius_m
+    return ((outer - sq) * (1.0 / (outer - inner))).clamp(0.0, 1.0)
+
+
 def knn(queries: Tensor, points: Tensor, k: int) -> tuple[Tensor, Tensor]:
     """k nearest points of each query.
 
@@ -161,15 +179,18 @@ class GroupMLP(nn.Module):
         self.rest = SharedMLP(first, widths[1:])
         self.out_channels = self.rest.out_channels if len(widths) > 1 else first
 
-    def forward(self, rel_xyz: Tensor, projected: Tensor) -> Tensor:
-        """rel_xyz (B, S, K, 3), gathered ``project_features`` output (B, S, K, W1)
-        -> pooled (B, S, C_out)."""
+    def forward(self, rel_xyz: Tensor, projected: Tensor, weights: Tensor) -> Tensor:
+        """rel_xyz (B, S, K, 3), gathered ``project_features`` output (B, S, K, W1),
+        neighbour weights (B, S, K, 1) in [0, 1] -> pooled (B, S, C_out).
+
+        The features after the last ReLU are >= 0, so scaling them by a weight near 0
+        removes a neighbour from the max smoothly."""
         x = projected + self.project_xyz(rel_xyz)
         shape = x.shape[:-1]
         x = torch.relu(self.first_norm(x.reshape(-1, x.shape[-1]))).reshape(*shape, -1)
         # max() rather than amax(): its backward scatters through the argmax instead of
         # building an equality mask over every grouped slot.
-        return self.rest(x).max(dim=2).values
+        return (self.rest(x) * weights).max(dim=2).values
 
 
 class SetAbstractionMSG(nn.Module):
@@ -195,9 +216,10 @@ class SetAbstractionMSG(nn.Module):
         groups = multi_ball_query(centroids, xyz, self.radii_m, self.num_samples)
         outputs = []
         for radius, idx, mlp in zip(self.radii_m, groups, self.mlps, strict=True):
-            rel = (gather_points(xyz, idx) - centroids.unsqueeze(2)) * (1.0 / radius)
+            offsets = gather_points(xyz, idx) - centroids.unsqueeze(2)
+            weights = ball_edge_weights(offsets.detach(), radius)
             projected = gather_points(mlp.project_features(features), idx)
-            outputs.append(mlp(rel, projected))
+            outputs.append(mlp(offsets * (1.0 / radius), projected, weights))
         return centroids, torch.cat(outputs, dim=-1)
 
 

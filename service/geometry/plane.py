@@ -70,3 +70,43 @@ def dominant_plane(
     normal, offset = fit_plane_lstsq(p[inliers])
     inliers = np.abs(np.einsum("ij,j->i", p, normal) + offset) <= distance_m
     return Plane(normal=normal, offset=offset, inliers=inliers)
+
+
+def find_support(
+    points_cam_m: np.ndarray,
+    up_cam: np.ndarray | None,
+    distance_m: float,
+    rng: np.random.Generator,
+    *,
+    iterations: int = 200,
+    min_inlier_fraction: float = 0.1,
+    max_tilt_deg: float = 30.0,
+    max_below_fraction: float = 0.05,
+) -> Plane | None:
+    """The supporting surface (table, bin floor) of a camera-frame view, or None.
+
+    The dominant plane of ``points_cam_m`` (N, 3), its normal oriented toward the camera
+    at the origin, accepted as the support only when it is within ``max_tilt_deg`` of
+    ``up_cam`` (skipped when None: no extrinsics) and at most ``max_below_fraction`` of
+    the points lie more than ``2 * distance_m`` beneath it (a large object's top face
+    seen with the table around it is not a support).
+    """
+    points = np.asarray(points_cam_m, dtype=np.float64).reshape(-1, 3)
+    plane = dominant_plane(points, distance_m, rng, iterations=iterations,
+                           min_inlier_fraction=min_inlier_fraction)
+    if plane is None:
+        return None
+    if plane.offset < 0:
+        # Orient the normal toward the camera at the origin: n . 0 + d > 0.
+        plane = Plane(normal=-plane.normal, offset=-plane.offset, inliers=plane.inliers)
+    side = 1.0
+    if up_cam is not None:
+        up = np.asarray(up_cam, dtype=np.float64)
+        cos = float(plane.normal @ up) / max(float(np.linalg.norm(up)), 1e-12)
+        if np.degrees(np.arccos(min(1.0, abs(cos)))) > max_tilt_deg:
+            return None
+        side = 1.0 if cos >= 0 else -1.0
+    below = np.mean(plane.signed_distance(points) * side < -2.0 * distance_m)
+    if below > max_below_fraction:
+        return None
+    return plane

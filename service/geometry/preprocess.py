@@ -25,6 +25,7 @@ from service.geometry.cloud import (
     voxel_downsample,
 )
 from service.geometry.normals import estimate_normals
+from service.geometry.plane import find_support
 from service.geometry.sampling import fps_with_padding
 from service.geometry.transform import (
     is_identity,
@@ -38,6 +39,10 @@ OUTLIER_METHODS = ("statistical", "radius", "none")
 #: toward the camera, for consumers that estimate normals themselves where needed
 #: (the analytic policy fits the cup footprint at its candidates only).
 NORMAL_METHODS = ("open3d", "view")
+#: Support search of ``support_removal_m``: RANSAC inlier distance, rounds, fixed seed.
+SUPPORT_FIT_DISTANCE_M = 0.006
+SUPPORT_RANSAC_ITERATIONS = 200
+SUPPORT_RANSAC_SEED = 0
 
 
 @dataclass(frozen=True)
@@ -63,6 +68,11 @@ class PreprocessParams:
     normal_method: str = "open3d"
     #: Points given to the learned network (FPS order).
     num_points: int = 2048
+    #: Drop the support (table, bin floor: ``plane.find_support`` on the cloud) and every
+    #: point less than this far above it, so the network's points fall on the objects;
+    #: 0 keeps the support. When no support is found, or nothing would be left, the
+    #: cloud is kept whole.
+    support_removal_m: float = 0.0
 
     def __post_init__(self) -> None:
         near, far = (float(v) for v in self.depth_range_m)
@@ -77,6 +87,8 @@ class PreprocessParams:
             raise ValueError("pixel_stride must be >= 1")
         if self.voxel_size_m < 0 or self.normal_radius_m <= 0 or self.num_points <= 0:
             raise ValueError("voxel_size_m >= 0, normal_radius_m > 0 and num_points > 0 needed")
+        if self.support_removal_m < 0:
+            raise ValueError("support_removal_m must be >= 0")
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready dict (tuples become lists)."""
@@ -120,6 +132,9 @@ class Cloud:
     depth_m: np.ndarray | None = None
     valid_mask: np.ndarray | None = None
     num_valid_pixels: int = 0
+    #: Unit normal (3,) of the support the pipeline removed, camera frame, toward the
+    #: camera; None when it removed none.
+    support_normal_cam: np.ndarray | None = None
 
     def __len__(self) -> int:
         return int(self.points_cam_m.shape[0])
@@ -138,6 +153,7 @@ class Cloud:
             depth_m=self.depth_m,
             valid_mask=self.valid_mask,
             num_valid_pixels=self.num_valid_pixels,
+            support_normal_cam=self.support_normal_cam,
         )
 
 
@@ -217,6 +233,11 @@ def preprocess(
     else:
         inlier = np.ones(len(points_cam), dtype=bool)
     points_cam, points_base, pixels_uv = points_cam[inlier], points_base[inlier], pixels_uv[inlier]
+    support_normal = None
+    if params.support_removal_m > 0 and len(points_cam) >= 3:
+        up_cam = None if is_identity(T) else T[:3, :3].T @ np.array([0.0, 0.0, 1.0])
+        keep, support_normal = off_support_mask(points_cam, up_cam, params.support_removal_m)
+        points_cam, points_base, pixels_uv = points_cam[keep], points_base[keep], pixels_uv[keep]
     timings["preprocess"] = _elapsed_ms(start)
 
     start = time.perf_counter()
@@ -240,7 +261,27 @@ def preprocess(
         depth_m=depth_m,
         valid_mask=valid,
         num_valid_pixels=num_valid,
+        support_normal_cam=support_normal,
     )
+
+
+def off_support_mask(
+    points_cam_m: np.ndarray, up_cam: np.ndarray | None, height_m: float
+) -> tuple[np.ndarray, np.ndarray | None]:
+    """(N,) bool, the points more than ``height_m`` above the support of the cloud, and
+    the support's unit normal (camera frame, toward the camera), or all True and None
+    when there is no support (or nothing above it). The RANSAC seed is fixed, so the
+    same cloud always gives the same answer."""
+    rng = np.random.default_rng(SUPPORT_RANSAC_SEED)
+    plane = find_support(points_cam_m, up_cam, SUPPORT_FIT_DISTANCE_M, rng,
+                         iterations=SUPPORT_RANSAC_ITERATIONS)
+    everything = np.ones(len(points_cam_m), dtype=bool)
+    if plane is None:
+        return everything, None
+    keep = plane.signed_distance(points_cam_m) > height_m
+    if not keep.any():
+        return everything, None
+    return keep, plane.normal.astype(np.float32)
 
 
 def sample_network_input(

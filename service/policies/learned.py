@@ -236,7 +236,11 @@ class LearnedPolicy:
         start = time.perf_counter()
         warnings: tuple[str, ...] = ()
         if cloud.frame == "camera":
-            up, warning = camera_up(cloud.points_cam_m)
+            if cloud.support_normal_cam is not None:
+                # The preprocessing removed the support: its normal is up.
+                up, warning = cloud.support_normal_cam.astype(np.float64), WARN_UP_FROM_PLANE
+            else:
+                up, warning = camera_up(cloud.points_cam_m)
             R_net_cam = rotation_taking(up, _BASE_UP).astype(np.float32)
             warnings = (warning,)
         else:

@@ -4,9 +4,11 @@ import pytest
 import torch
 
 from model_export.nets.pointnet2 import (
+    BALL_EDGE_START,
     FeaturePropagation,
     PointNet2Backbone,
     SetAbstractionMSG,
+    ball_edge_weights,
     ball_query,
     square_distance,
 )
@@ -125,3 +127,35 @@ def test_normals_flag_decides_whether_normals_change_the_output(use_normals, tin
     with torch.no_grad():
         changed = not torch.allclose(net(points, normals), net(points, -normals))
     assert changed == use_normals
+
+
+def test_ball_edge_weights_fade_from_one_to_zero_over_the_outer_band():
+    radius = 0.1
+    distances = torch.tensor([0.0, 0.5, BALL_EDGE_START, 0.9, 1.0, 1.2]) * radius
+    offsets = torch.stack([distances, torch.zeros(6), torch.zeros(6)], dim=-1)
+    weights = ball_edge_weights(offsets, radius)[:, 0]
+    inner_sq, outer_sq = (BALL_EDGE_START * radius) ** 2, radius**2
+    expected = torch.tensor([1.0, 1.0, 1.0, (outer_sq - (0.09) ** 2) / (outer_sq - inner_sq), 0.0,
+                             0.0])
+    assert torch.allclose(weights, expected, atol=1e-6)
+
+
+def test_set_abstraction_is_continuous_when_a_neighbour_crosses_the_radius(tiny_cfg, cloud):
+    """A point moved from just inside to just outside a ball changes the pooled features
+    by about the move, not by a whole feature (what keeps torch and onnxruntime, which
+    round distances differently, within the export's parity tolerance)."""
+    cfg = tiny_cfg()
+    level_cfg = cfg.backbone.levels[0]
+    level = SetAbstractionMSG(level_cfg, in_channels=5).eval()
+    points, _ = cloud(batch=1, seed=3)
+    features = torch.rand(1, TINY_POINTS, 5, generator=torch.Generator().manual_seed(4)) * 5
+    radius = level_cfg.radii_m[0]
+    centroid = points[0, 0]
+    direction = torch.tensor([1.0, 0.0, 0.0])
+    outputs = []
+    for r in (radius * (1 - 1e-4), radius * (1 + 1e-4)):
+        moved = points.clone()
+        moved[0, -1] = centroid + r * direction
+        with torch.no_grad():
+            outputs.append(level(moved, features)[1][0, 0])
+    assert (outputs[0] - outputs[1]).abs().max() < 1e-3

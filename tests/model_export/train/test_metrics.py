@@ -9,6 +9,7 @@ import torch
 from model_export import metrics as mx
 from model_export.losses import (
     best_point_mask,
+    quality_loss,
     robust_sq,
     sample_to_label_mse,
     sampling_loss,
@@ -123,3 +124,17 @@ def test_top_m_loss_falls_when_the_best_point_is_ranked_first():
     bad = torch.tensor([[[0.0, 5], [0, 0], [0, 0], [0, 0], [0, 0]]])
     assert float(top_m_loss(good, xyz, best, 1, 0.01)) == pytest.approx(0.0, abs=1e-6)
     assert float(top_m_loss(bad, xyz, best, 1, 0.01)) > 0.9
+
+
+def test_quality_loss_is_the_soft_target_cross_entropy_of_the_logit_margin():
+    # Margins 0 and ln 3 give positive probabilities 1/2 and 3/4.
+    logits = torch.tensor([[[0.0, 0.0], [0.0, math.log(3.0)]]])
+    quality = torch.tensor([[0.2, 1.0]])
+    expected = -(0.2 * math.log(0.5) + 0.8 * math.log(0.5) + math.log(0.75)) / 2
+    assert quality_loss(logits, quality).item() == pytest.approx(expected, rel=1e-6)
+    # Its minimum over the margin lies where the probability equals the quality.
+    margins = torch.linspace(-4, 4, 801)
+    values = [quality_loss(torch.tensor([[[0.0, float(m)]]]), torch.tensor([[0.3]])).item()
+              for m in margins]
+    best = float(torch.sigmoid(margins[int(np.argmin(values))]))
+    assert best == pytest.approx(0.3, abs=0.01)

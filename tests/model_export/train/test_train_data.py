@@ -6,6 +6,7 @@ from hypothesis import strategies as st
 from model_export.config import DataConfig
 from model_export.train_data import (
     CachedPoints,
+    ConcatScenes,
     ProceduralScenes,
     collate,
     draw_candidates,
@@ -64,3 +65,17 @@ def test_cached_points_serves_the_same_arrays_without_rereading():
     cached[0]
     assert cached[2] is not cached[2]  # beyond capacity: built again each time
     assert cached.card == source.card and len(cached) == 3
+
+
+def test_concatenated_sources_read_in_order_and_must_agree_on_their_settings():
+    a, b = ProceduralScenes(3, 64, seed=0), ProceduralScenes(2, 64, seed=1)
+    both = ConcatScenes([a, b])
+    assert len(both) == 5 and both.card is a.card
+    assert [both[i].scene_id for i in range(5)] == [
+        *(a[i].scene_id for i in range(3)), *(b[i].scene_id for i in range(2))]
+    with pytest.raises(IndexError):
+        both[5]
+    with pytest.raises(ValueError, match="num_points"):
+        ConcatScenes([a, ProceduralScenes(2, 128, seed=1)])
+    with pytest.raises(ValueError, match="positive_threshold"):
+        ConcatScenes([a, ProceduralScenes(2, 64, seed=1, threshold=0.7)])

@@ -3,8 +3,9 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
-from service.geometry.plane import dominant_plane
+from service.geometry.plane import dominant_plane, find_support
 
 
 def test_dominant_plane_finds_the_table_under_clutter() -> None:
@@ -30,3 +31,37 @@ def test_no_plane_in_a_scatter_or_in_too_few_points() -> None:
     rng = np.random.default_rng(2)
     assert dominant_plane(rng.uniform(size=(2000, 3)), 0.002, rng) is None
     assert dominant_plane(np.zeros((2, 3)), 0.01, rng) is None
+
+
+def _table_with_raised_top(top_fraction: float, rng: np.random.Generator) -> np.ndarray:
+    """Camera-frame points: a table 0.6 m below the camera (z_cam = 0.6), and a box top
+    5 cm above it (z_cam = 0.55) holding ``top_fraction`` of the points."""
+    num = 4000
+    top = int(num * top_fraction)
+    table = np.column_stack([rng.uniform(-0.3, 0.3, num - top), rng.uniform(-0.2, 0.2, num - top),
+                             np.full(num - top, 0.6)])
+    box = np.column_stack([rng.uniform(-0.1, 0.1, top), rng.uniform(-0.1, 0.1, top),
+                           np.full(top, 0.55)])
+    return np.concatenate([table, box])
+
+
+def test_find_support_takes_the_table_and_orients_it_toward_the_camera() -> None:
+    points = _table_with_raised_top(0.2, np.random.default_rng(0))
+    plane = find_support(points, None, 0.005, np.random.default_rng(1))
+    assert plane is not None
+    np.testing.assert_allclose(plane.normal, [0.0, 0.0, -1.0], atol=1e-6)
+    assert plane.signed_distance(np.zeros((1, 3)))[0] > 0  # camera on the normal's side
+    assert plane.signed_distance(np.array([[0.0, 0.0, 0.55]]))[0] == pytest.approx(0.05)
+
+
+def test_find_support_refuses_a_box_top_with_the_table_below_it() -> None:
+    points = _table_with_raised_top(0.6, np.random.default_rng(0))  # the top dominates
+    assert find_support(points, None, 0.005, np.random.default_rng(1)) is None
+
+
+def test_find_support_refuses_a_plane_too_tilted_from_up() -> None:
+    points = _table_with_raised_top(0.2, np.random.default_rng(0))
+    sideways = np.array([1.0, 0.0, 0.0])
+    assert find_support(points, sideways, 0.005, np.random.default_rng(1)) is None
+    up = np.array([0.0, 0.0, -1.0])
+    assert find_support(points, up, 0.005, np.random.default_rng(1)) is not None

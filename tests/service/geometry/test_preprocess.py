@@ -109,3 +109,38 @@ def test_network_input_is_in_fps_order_and_padded() -> None:
     small = cloud.select(np.arange(10))
     padded = sample_network_input(small, 25, np.random.default_rng(0))
     assert padded.shape == (25,) and set(padded.tolist()) == set(range(10))
+
+
+def test_support_removal_keeps_only_points_above_the_table() -> None:
+    params = PreprocessParams(voxel_size_m=0.006, support_removal_m=0.006)
+    whole = preprocess(DEPTH, INTR, T_SCENE, PARAMS)
+    cloud = preprocess(DEPTH, INTR, T_SCENE, params)
+    assert 0 < len(cloud) < len(whole)
+    # The table is z = 0 in the base frame: nothing within 6 mm of it is left, and every
+    # point of the box and the can (well above it) is kept.
+    assert cloud.points_base_m[:, 2].min() > 0.006 - 1e-3
+    assert np.sum(cloud.points_base_m[:, 2] > 0.01) == np.sum(whole.points_base_m[:, 2] > 0.01)
+    up_cam = T_SCENE[:3, :3].T @ np.array([0.0, 0.0, 1.0])
+    assert cloud.support_normal_cam is not None
+    assert float(cloud.support_normal_cam @ up_cam) > 0.999
+    assert whole.support_normal_cam is None
+
+
+def test_support_removal_works_without_extrinsics_and_is_deterministic() -> None:
+    params = PreprocessParams(voxel_size_m=0.006, support_removal_m=0.006)
+    in_base = preprocess(DEPTH, INTR, T_SCENE, params)
+    in_cam = preprocess(DEPTH, INTR, np.eye(4), params)
+    again = preprocess(DEPTH, INTR, np.eye(4), params)
+    np.testing.assert_array_equal(in_cam.points_cam_m, again.points_cam_m)
+    np.testing.assert_array_equal(in_cam.pixels_uv, in_base.pixels_uv)
+
+
+def test_support_removal_keeps_a_cloud_with_no_support_whole() -> None:
+    # Only the tops in view (a mask): the top face is the dominant plane, nothing lies
+    # above it, so nothing is removed.
+    params = PreprocessParams(voxel_size_m=0.006, support_removal_m=0.006)
+    box_only = np.isfinite(DEPTH) & (np.nanmin(DEPTH) + 0.02 > DEPTH)
+    cloud = preprocess(DEPTH, INTR, T_SCENE, params, mask=box_only)
+    whole = preprocess(DEPTH, INTR, T_SCENE, PARAMS, mask=box_only)
+    assert len(cloud) == len(whole) > 0
+    assert cloud.support_normal_cam is None
