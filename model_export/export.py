@@ -3,8 +3,9 @@
 The whole inference path (backbone, sampler, classifier) becomes ONE ``model.onnx``
 with its weights inside (no ``.onnx.data`` beside it). Before anything is written,
 onnxruntime must reproduce torch on held-out scenes: every point score within
-``PARITY_TOLERANCE`` and exactly the same sampled indices, in the same order, with no
-NaN or infinity anywhere. A model that fails is never written. Beside the model go a
+``PARITY_TOLERANCE`` and exactly the same sampled points, in the same order, with no
+NaN or infinity anywhere (torch's reference breaking neighbour and score ties by the
+lower index, as ONNX TopK does). A model that fails is never written. Beside the model go a
 ``manifest.json`` (``service.inference.manifest.Manifest``) that the service verifies
 and reads its preprocessing from, and a human-readable ``MODEL_CARD.md``.
 
@@ -35,6 +36,7 @@ import numpy as np
 import onnxruntime as ort
 import torch
 
+from model_export.nets.pointnet2 import lowest_index_ties
 from service.geometry.sampling import fps_with_padding
 from service.inference.manifest import (
     INPUT_NAMES,
@@ -225,7 +227,9 @@ def check_parity(
     """Run torch and onnxruntime on every scene; raise ``ParityError`` on any mismatch.
 
     Fails when any output is non-finite, any point or sample score differs by more
-    than ``tolerance``, or the sampled indices differ in value or order.
+    than ``tolerance``, or the sampled points differ (in position or order; copies of
+    a repeated input point count as the same point). The torch reference breaks ties
+    as ONNX TopK does (``lowest_index_ties``).
     """
     if not scenes:
         raise ParityError("no parity scenes")
@@ -234,7 +238,8 @@ def check_parity(
     worst_point = worst_sample = 0.0
     failures: list[str] = []
     for scene in scenes:
-        with torch.no_grad():
+        # The reference breaks neighbour and score ties as ONNX's TopK does.
+        with torch.no_grad(), lowest_index_ties():
             ref = model(torch.from_numpy(scene.points_m)[None],
                         torch.from_numpy(scene.normals)[None])
         ref_points, ref_idx, ref_samples = (t[0].cpu().numpy() for t in ref)
@@ -252,12 +257,16 @@ def check_parity(
             failures.append(
                 f"{scene.label}: score difference {max(d_point, d_sample):.3g} > {tolerance:g}"
             )
-        if ref_idx.shape != got.sample_indices.shape or not np.array_equal(
-            ref_idx.astype(np.int64), got.sample_indices
-        ):
-            differing = int(np.sum(ref_idx.astype(np.int64) != got.sample_indices)) \
-                if ref_idx.shape == got.sample_indices.shape else ref_idx.size
-            failures.append(f"{scene.label}: {differing} of {ref_idx.size} sampled indices differ")
+        # The same selected POINTS: where the input repeats a point (cyclic padding of a
+        # small cloud) its copies score alike up to rounding, and either copy is it.
+        if ref_idx.shape != got.sample_indices.shape:
+            failures.append(f"{scene.label}: sampled index shapes differ")
+            continue
+        same = np.all(scene.points_m[ref_idx.astype(np.int64)]
+                      == scene.points_m[got.sample_indices], axis=-1)
+        if not same.all():
+            failures.append(f"{scene.label}: {int(np.sum(~same))} of {ref_idx.size} sampled "
+                            "points differ")
     if failures:
         raise ParityError("onnxruntime does not match torch: " + "; ".join(failures))
     return ParityReport(
@@ -499,7 +508,7 @@ def render_model_card(manifest: Manifest, dataset_description: str) -> str:
         f"onnxruntime against torch on {manifest.parity.scenes} scenes ({manifest.parity.source}): "
         f"largest point-score difference {manifest.parity.max_abs_point_score_diff:.2e}, "
         f"sample-score difference {manifest.parity.max_abs_sample_score_diff:.2e} "
-        f"(tolerance {manifest.parity.tolerance:g}); sampled indices identical.",
+        f"(tolerance {manifest.parity.tolerance:g}); sampled points identical.",
         "",
         "## Preprocessing",
         "",

@@ -20,7 +20,7 @@ from torch import Tensor, nn
 
 from model_export.config import SamplerKind, TrainConfig
 from model_export.nets.classifier import PointClassifier, positive_probability
-from model_export.nets.pointnet2 import PointNet2Backbone, centre_cloud
+from model_export.nets.pointnet2 import PointNet2Backbone, centre_cloud, top_k
 from model_export.nets.samplers import ChamferSampler, SelectionSampler, soft_gather
 from model_export.nets.single_point import SinglePointScorer
 
@@ -55,7 +55,7 @@ class GraspNet(nn.Module):
         elif isinstance(self.sampler, ChamferSampler):
             sample_indices = self.sampler.indices(features, centre_cloud(points))
         else:
-            sample_indices = torch.topk(point_scores, self.num_samples, dim=-1).indices
+            sample_indices = top_k(point_scores, self.num_samples, largest=True)[1]
         # The classifier is per point, so scoring the sampled features (S . F with a
         # one-hot S) is the gather of the per-point scores.
         sample_scores = torch.gather(point_scores, 1, sample_indices)

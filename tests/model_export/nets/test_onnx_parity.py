@@ -50,3 +50,34 @@ def test_onnxruntime_matches_torch_with_dynamic_batch(sampler, overrides, tiny_c
         np.testing.assert_array_equal(got[1], want[1])
         np.testing.assert_allclose(got[0], want[0], atol=SCORE_TOLERANCE, rtol=0)
         np.testing.assert_allclose(got[2], want[2], atol=SCORE_TOLERANCE, rtol=0)
+
+
+@pytest.mark.parametrize("sampler", ["selection", "none"])
+def test_parity_holds_on_a_cloud_full_of_distance_ties(sampler, tiny_cfg, tmp_path):
+    """Points on a 5 mm lattice, most of them twice (as cyclic padding repeats a small
+    cloud): many neighbour distances tie exactly, and copies score alike. torch's ``topk`` leaves their order open;
+    in ``lowest_index_ties`` the reference takes ONNX TopK's order, and matches."""
+    from model_export.nets.pointnet2 import lowest_index_ties
+
+    net = GraspNet.from_config(tiny_cfg(sampler))
+    rng = np.random.default_rng(5)
+    grid = np.round(rng.uniform([0, 0, 0], [0.2, 0.15, 0.03], (160, 3)) / 0.005) * 0.005
+    xyz = np.concatenate([grid, grid])[:256] + np.array([0.4, -0.1, 0.05])
+    points = torch.from_numpy(xyz.astype(np.float32))[None]
+    normals = torch.zeros_like(points)
+    normals[..., 2] = 1.0
+    net.train()
+    net(torch.cat([points, points + 0.003]), torch.cat([normals, normals]))
+    net.eval()
+    path = tmp_path / "model.onnx"
+    torch.onnx.export(net, (points, normals), str(path), dynamo=True, external_data=False,
+                      input_names=INPUT_NAMES, output_names=OUTPUT_NAMES)
+    session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    got = session.run(OUTPUT_NAMES, {"points": points.numpy(), "normals": normals.numpy()})
+    with torch.no_grad(), lowest_index_ties():
+        want = [t.numpy() for t in net(points, normals)]
+    # The same points: copies of one point score alike up to rounding, so which copy
+    # comes first is not defined; its coordinates are.
+    np.testing.assert_array_equal(xyz[got[1][0]], xyz[want[1][0]])
+    np.testing.assert_allclose(got[0], want[0], atol=SCORE_TOLERANCE, rtol=0)
+    np.testing.assert_allclose(got[2], want[2], atol=SCORE_TOLERANCE, rtol=0)
