@@ -55,8 +55,9 @@ def test_onnxruntime_matches_torch_with_dynamic_batch(sampler, overrides, tiny_c
 @pytest.mark.parametrize("sampler", ["selection", "none"])
 def test_parity_holds_on_a_cloud_full_of_distance_ties(sampler, tiny_cfg, tmp_path):
     """Points on a 5 mm lattice, most of them twice (as cyclic padding repeats a small
-    cloud): many neighbour distances tie exactly, and copies score alike. torch's ``topk`` leaves their order open;
-    in ``lowest_index_ties`` the reference takes ONNX TopK's order, and matches."""
+    cloud): many neighbour distances tie exactly, and copies score alike. torch's
+    ``topk`` leaves their order open; in ``lowest_index_ties`` the reference takes ONNX
+    TopK's order, and matches."""
     from model_export.nets.pointnet2 import lowest_index_ties
 
     net = GraspNet.from_config(tiny_cfg(sampler))
