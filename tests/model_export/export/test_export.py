@@ -124,7 +124,7 @@ def test_export_drops_optimiser_when_it_folds_a_tiny_epsilon(tiny_net, tiny_info
     assert np.all(np.isfinite(bundle.session.run(scene.points_m, scene.normals).point_scores))
 
 
-def test_parity_reports_differing_indices(tiny_net):
+def test_parity_reports_differing_sampled_points(tiny_net):
     graph = export_graph(tiny_net, TINY_POINTS)
     scene = synthetic_scenes(TINY_POINTS, count=1)[0]
 
@@ -133,7 +133,7 @@ def test_parity_reports_differing_indices(tiny_net):
             scores, indices, values = tiny_net(points, normals)
             return scores, indices.flip(1), values.flip(1)
 
-    with pytest.raises(ParityError, match="sampled indices differ"):
+    with pytest.raises(ParityError, match="sampled points differ"):
         check_parity(Reversed(), graph.onnx_bytes, [scene], source="synthetic",
                      tolerance=1.0)
 
