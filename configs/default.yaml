@@ -66,7 +66,7 @@ batch_size: 8
 # One intra-op thread: on this shared 2-core machine 2 threads measured 2.2-2.5 s per
 # step against 0.8-1.1 s with one (other jobs running); raise it on an idle machine.
 num_threads: 1
-steps: 12000
+steps: 9000
 log_every: 20
 eval_every: 500
 checkpoint_every: 250
