@@ -124,6 +124,9 @@ class ExportInputs:
     dataset_description: str = "synthetic parity clouds only (no dataset given)"
     training: dict[str, Any] = field(default_factory=dict)
     label_quality_threshold: float | None = None
+    #: Where the graph's candidates come from: the trained sampler ("sampler"), or the
+    #: M best classifier scores with the sampler left out ("classifier").
+    candidates: str = "sampler"
 
 
 # --------------------------------------------------------------------------- export
@@ -429,7 +432,8 @@ def build_manifest(graph: ExportedGraph, parity: ParityReport, info: ExportInput
         onnxruntime_version=ort.__version__,
         torch_version=torch.__version__,
         parity=parity,
-        exporter={"dynamo": True, "optimized": graph.optimized, "single_file": True},
+        exporter={"dynamo": True, "optimized": graph.optimized, "single_file": True,
+                  "candidates": info.candidates},
         training=info.training,
     )
 
@@ -459,7 +463,9 @@ def render_model_card(manifest: Manifest, dataset_description: str) -> str:
         f"- exported: {manifest.created} (torch {manifest.torch_version}, ONNX opset "
         f"{manifest.opset}, onnxruntime {manifest.onnxruntime_version})",
         f"- input: {manifest.num_points} points with normals, base frame, farthest-point order",
-        f"- output: a score in [0, 1] per point and {manifest.num_samples} sampled candidates",
+        f"- output: a score in [0, 1] per point and {manifest.num_samples} candidates ("
+        + ("the best-scored points" if manifest.exporter.get("candidates") == "classifier"
+           else "the sampler's picks") + ")",
         "",
         "## Intended use",
         "",
@@ -491,10 +497,13 @@ def render_model_card(manifest: Manifest, dataset_description: str) -> str:
         lines.append("- no training facts were recorded in the checkpoint")
     lines += ["", "## Held-out metrics", ""]
     if manifest.metrics and manifest.metrics_source:
-        lines += [f"From {manifest.metrics_source}. The service answers with the sampler's "
-                  "picks (the `sampler` rows); `classifier` rows rank every point by its own "
-                  "score; the analytic policy is the service's geometric scorer on the same "
-                  "scenes.", ""]
+        served = ("the classifier's best-scored points (the `classifier` rows; this graph "
+                  "leaves the trained sampler out)"
+                  if manifest.exporter.get("candidates") == "classifier"
+                  else "the sampler's picks (the `sampler` rows); `classifier` rows rank "
+                  "every point by its own score")
+        lines += [f"From {manifest.metrics_source}. The service answers with {served}; the "
+                  "analytic policy is the service's geometric scorer on the same scenes.", ""]
     if manifest.metrics:
         lines += ["| metric | this model | analytic policy |", "|---|---|---|"]
         lines += [f"| {key} | {_fmt(value)} | {_baseline_value(manifest, key)} |"
@@ -634,6 +643,10 @@ EVALUATION_FILES = ("evaluation.json", "eval.json", "metrics.json")
 DATASET_CARD_FILE = "dataset.json"
 
 
+#: State-dict prefix of the sampler's weights in ``GraspNet``.
+SAMPLER_PREFIX = "sampler."
+
+
 def _network_state(checkpoint: dict[str, Any]) -> dict[str, torch.Tensor]:
     for key in _STATE_KEYS:
         state = checkpoint.get(key)
@@ -654,12 +667,15 @@ def _first_existing(directory: Path, names: Sequence[str]) -> Path | None:
     return None
 
 
-def load_checkpoint_network(checkpoint_path: Path) -> tuple[torch.nn.Module, Any, dict[str, Any]]:
+def load_checkpoint_network(checkpoint_path: Path, candidates: str = "sampler"
+                            ) -> tuple[torch.nn.Module, Any, dict[str, Any]]:
     """``(GraspNet in eval mode, TrainConfig, raw checkpoint dict)`` from a training checkpoint.
 
     The checkpoint must carry its config (``config``: ``TrainConfig.to_dict()``) so the
     network is rebuilt exactly as trained; weights must load with no missing or
-    unexpected keys.
+    unexpected keys. ``candidates="classifier"`` rebuilds it without its sampler: the
+    graph's M candidates (M of the trained sampler) are then the M best-scored points,
+    and the sampler's weights are left out.
     """
     from model_export.config import TrainConfig
     from model_export.nets.grasp_net import GraspNet
@@ -672,8 +688,19 @@ def load_checkpoint_network(checkpoint_path: Path) -> tuple[torch.nn.Module, Any
         raise ExportError(f"{checkpoint_path} is not a training checkpoint with a saved config")
     config = checkpoint["config"]
     cfg = config if isinstance(config, TrainConfig) else TrainConfig.from_dict(config)
-    net = GraspNet.from_config(cfg)
-    missing, unexpected = net.load_state_dict(_network_state(checkpoint), strict=False)
+    state = _network_state(checkpoint)
+    if candidates == "classifier":
+        net_cfg = cfg.model_copy(update={
+            "sampler": "none",
+            "loss": cfg.loss.model_copy(update={"top_m": cfg.num_samples}),
+        })
+        state = {k: v for k, v in state.items() if not k.startswith(SAMPLER_PREFIX)}
+    elif candidates == "sampler":
+        net_cfg = cfg
+    else:
+        raise ExportError(f"candidates must be 'sampler' or 'classifier', got {candidates!r}")
+    net = GraspNet.from_config(net_cfg)
+    missing, unexpected = net.load_state_dict(state, strict=False)
     if missing or unexpected:
         raise ExportError(
             f"checkpoint weights do not fit the config's network: missing {missing[:5]}, "
@@ -729,6 +756,7 @@ def export_checkpoint(
     version: str | None = None,
     evaluation_path: str | Path | None = None,
     parity_scenes: int = DEFAULT_PARITY_SCENES,
+    candidates: str = "sampler",
 ) -> Manifest:
     """Export a training checkpoint to a verified bundle (``suction-grasp export``).
 
@@ -741,7 +769,7 @@ def export_checkpoint(
     from service.types import DEFAULT_CUP_RADIUS_M
 
     checkpoint_path = Path(checkpoint_path)
-    net, cfg, checkpoint = load_checkpoint_network(checkpoint_path)
+    net, cfg, checkpoint = load_checkpoint_network(checkpoint_path, candidates)
     num_points = cfg.backbone.num_points
 
     card: dict[str, Any] | None = None
@@ -812,6 +840,7 @@ def export_checkpoint(
         dataset_card_sha256=card_sha,
         dataset_description=_describe_dataset(card, root, split),
         training={**_training_facts(checkpoint), "checkpoint": checkpoint_path.name},
+        candidates=candidates,
     )
     if scenes is None:
         scenes = synthetic_scenes(num_points, parity_scenes)

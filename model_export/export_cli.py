@@ -31,6 +31,9 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
                         help="evaluation JSON (default: one found beside the checkpoint)")
     parser.add_argument("--parity-scenes", type=int, default=DEFAULT_PARITY_SCENES,
                         help=f"scenes for the parity check (default: {DEFAULT_PARITY_SCENES})")
+    parser.add_argument("--candidates", choices=("sampler", "classifier"), default="sampler",
+                        help="the graph's candidates: the trained sampler's picks, or the "
+                        "classifier's M best-scored points with the sampler left out")
     parser.set_defaults(func=run)
     return parser
 
@@ -46,14 +49,15 @@ def run(args: argparse.Namespace) -> int:
         manifest = export_checkpoint(
             args.checkpoint, args.out, data_root=args.data, split=args.split, name=args.name,
             version=args.version, evaluation_path=args.evaluation,
-            parity_scenes=args.parity_scenes,
+            parity_scenes=args.parity_scenes, candidates=args.candidates,
         )
     except ExportError as exc:
         print(f"export failed, nothing written: {exc}", file=sys.stderr)
         return 1
     print(f"wrote {args.out}: {manifest.name} {manifest.version} sha256 {manifest.sha256}")
     print(f"parity over {manifest.parity.scenes} scenes ({manifest.parity.source}): "
-          f"max |score diff| {manifest.parity.max_abs_point_score_diff:.2e}, indices identical")
+          f"max |score diff| {manifest.parity.max_abs_point_score_diff:.2e}, sampled points "
+          "identical")
     return 0
 
 

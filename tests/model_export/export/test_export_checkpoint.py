@@ -43,6 +43,28 @@ def test_export_checkpoint_records_config_metrics_and_training(small_checkpoint,
     load_bundle(tmp_path / "bundle")
 
 
+def test_classifier_candidates_leave_the_sampler_out_and_take_the_best_scores(
+        small_checkpoint, tmp_path):
+    with_sampler, cfg, _ = load_checkpoint_network(small_checkpoint)
+    classifier, _, _ = load_checkpoint_network(small_checkpoint, candidates="classifier")
+    assert classifier.sampler is None and with_sampler.sampler is not None
+    points = torch.rand(1, cfg.backbone.num_points, 3) * 0.3
+    normals = torch.nn.functional.normalize(torch.randn_like(points), dim=-1)
+    with torch.no_grad():
+        scores, indices, sample_scores = classifier(points, normals)
+        reference_scores = with_sampler(points, normals)[0]
+    torch.testing.assert_close(scores, reference_scores)  # the same backbone and classifier
+    assert indices.shape == (1, cfg.num_samples)
+    best = torch.sort(scores, descending=True).values[:, : cfg.num_samples]
+    torch.testing.assert_close(sample_scores, best)
+    manifest = export_checkpoint(small_checkpoint, tmp_path / "bundle", candidates="classifier")
+    assert manifest.exporter["candidates"] == "classifier"
+    assert manifest.num_samples == cfg.num_samples
+    assert "the best-scored points" in (tmp_path / "bundle" / "MODEL_CARD.md").read_text()
+    with pytest.raises(ExportError, match="candidates"):
+        load_checkpoint_network(small_checkpoint, candidates="chamfer")
+
+
 def test_checkpoint_without_config_is_refused(tmp_path):
     path = tmp_path / "bare.pt"
     torch.save({"model": {}}, path)
