@@ -199,10 +199,17 @@ def preprocess(
     valid = depth_range_mask(depth_m, near, far)
     num_valid = int(valid.sum())
     pick = valid
+    # With support removal the support is found on the whole (workspace) view, as in
+    # training, and the ROI applies afterwards: a mask around one object must not make
+    # that object's top face look like the table.
+    late_mask = None
     if mask is not None:
         mask = np.asarray(mask)
         check_image_shape(mask, intrinsics, what="mask")
-        pick = valid & mask.astype(bool)
+        if params.support_removal_m > 0:
+            late_mask = mask.astype(bool)
+        else:
+            pick = valid & mask.astype(bool)
     if params.pixel_stride > 1:
         strided = np.zeros_like(pick)
         k = params.pixel_stride
@@ -238,6 +245,11 @@ def preprocess(
         up_cam = None if is_identity(T) else T[:3, :3].T @ np.array([0.0, 0.0, 1.0])
         keep, support_normal = off_support_mask(points_cam, up_cam, params.support_removal_m)
         points_cam, points_base, pixels_uv = points_cam[keep], points_base[keep], pixels_uv[keep]
+    if late_mask is not None:
+        uv = pixels_uv.astype(np.int64)
+        inside_roi = late_mask[uv[:, 1], uv[:, 0]]
+        points_cam, points_base = points_cam[inside_roi], points_base[inside_roi]
+        pixels_uv = pixels_uv[inside_roi]
     timings["preprocess"] = _elapsed_ms(start)
 
     start = time.perf_counter()

@@ -135,12 +135,31 @@ def test_support_removal_works_without_extrinsics_and_is_deterministic() -> None
     np.testing.assert_array_equal(in_cam.pixels_uv, in_base.pixels_uv)
 
 
-def test_support_removal_keeps_a_cloud_with_no_support_whole() -> None:
-    # Only the tops in view (a mask): the top face is the dominant plane, nothing lies
-    # above it, so nothing is removed.
+def test_support_removal_finds_the_table_in_the_whole_view_not_in_the_roi() -> None:
+    # A mask around the tops only: inside it the top face is the dominant plane with
+    # nothing below it, but the support is looked for before the mask applies, so the
+    # tops stay and only the table goes.
     params = PreprocessParams(voxel_size_m=0.006, support_removal_m=0.006)
-    box_only = np.isfinite(DEPTH) & (np.nanmin(DEPTH) + 0.02 > DEPTH)
-    cloud = preprocess(DEPTH, INTR, T_SCENE, params, mask=box_only)
-    whole = preprocess(DEPTH, INTR, T_SCENE, PARAMS, mask=box_only)
+    depth = DEPTH
+    tops = np.isfinite(depth) & (depth < np.nanmin(depth) + 0.02)
+    cloud = preprocess(DEPTH, INTR, T_SCENE, params, mask=tops)
+    assert len(cloud) > 0 and cloud.support_normal_cam is not None
+    assert cloud.points_base_m[:, 2].min() > 0.05
+    uv = cloud.pixels_uv.astype(int)
+    assert tops[uv[:, 1], uv[:, 0]].all()
+    # The same points as the unmasked cloud's inside the mask.
+    whole = preprocess(DEPTH, INTR, T_SCENE, params)
+    uv_whole = whole.pixels_uv.astype(int)
+    np.testing.assert_array_equal(cloud.points_cam_m,
+                                  whole.points_cam_m[tops[uv_whole[:, 1], uv_whole[:, 0]]])
+
+
+def test_support_removal_keeps_a_view_of_one_flat_face_whole() -> None:
+    # A workspace box around the box top alone: that face is the only plane and nothing
+    # lies above it, so nothing is removed.
+    params = PreprocessParams(voxel_size_m=0.006, support_removal_m=0.006)
+    box_top = (np.array([-0.09, -0.07, 0.09]), np.array([0.09, 0.07, 0.11]))
+    cloud = preprocess(DEPTH, INTR, T_SCENE, params, workspace=box_top)
+    whole = preprocess(DEPTH, INTR, T_SCENE, PARAMS, workspace=box_top)
     assert len(cloud) == len(whole) > 0
     assert cloud.support_normal_cam is None
