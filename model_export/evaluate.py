@@ -271,8 +271,9 @@ def analytic_baseline(source: SceneSource, max_scenes: int = 0) -> dict[str, flo
 
 def network_rows(name: str, result: NetworkResult) -> dict[str, dict[str, float]]:
     rows = {f"{name}/classifier": result.classifier.summary()}
-    _, _, ap = mx.precision_recall_curve(result.pr_scores, result.pr_labels)
+    precision, recall, ap = mx.precision_recall_curve(result.pr_scores, result.pr_labels)
     rows[f"{name}/classifier"]["average_precision"] = ap
+    rows[f"{name}/classifier"]["best_f1"] = mx.best_f1(precision, recall)
     if result.sampler is not None:
         rows[f"{name}/sampler"] = result.sampler.summary()
     if result.sampler_alternate is not None:
@@ -285,6 +286,7 @@ def network_rows(name: str, result: NetworkResult) -> dict[str, dict[str, float]
 #: Columns of the markdown report, in order, with their display formats.
 REPORT_COLUMNS = (
     ("accuracy", "{:.1%}"), ("precision", "{:.1%}"), ("recall", "{:.1%}"), ("f1", "{:.1%}"),
+    ("best_f1", "{:.1%}"), ("average_precision", "{:.3f}"),
     ("top1_distance_m", "{:.4f}"), ("top5_distance_m", "{:.4f}"), ("coverage", "{:.1%}"),
     ("unique", "{:.1%}"), ("unique_count", "{:.1f}"), ("mae_m", "{:.4f}"),
     ("pick_success_top1", "{:.1%}"), (f"pick_success_any_of_{FALLBACK_ATTEMPTS}", "{:.1%}"),

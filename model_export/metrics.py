@@ -170,6 +170,15 @@ def precision_recall_curve(scores: np.ndarray, labels: np.ndarray
     return precision, recall, ap
 
 
+def best_f1(precision: np.ndarray, recall: np.ndarray) -> float:
+    """The largest F1 over the thresholds of a precision-recall curve (0 when none is
+    positive): what the classifier reaches at its best decision threshold."""
+    p, r = np.asarray(precision, np.float64), np.asarray(recall, np.float64)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        f1 = np.where(p + r > 0, 2 * p * r / (p + r), 0.0)
+    return float(np.max(f1)) if f1.size else 0.0
+
+
 def nanmean(values: list[float]) -> float:
     """Mean over the finite values; NaN when there are none."""
     arr = np.asarray(values, dtype=np.float64)

@@ -138,3 +138,11 @@ def test_quality_loss_is_the_soft_target_cross_entropy_of_the_logit_margin():
               for m in margins]
     best = float(torch.sigmoid(margins[int(np.argmin(values))]))
     assert best == pytest.approx(0.3, abs=0.01)
+
+
+def test_best_f1_is_the_largest_f1_over_the_curve():
+    precision = np.array([1.0, 0.5, 0.4])
+    recall = np.array([0.25, 0.5, 1.0])
+    # F1: 0.4, 0.5, 0.571...
+    assert mx.best_f1(precision, recall) == pytest.approx(2 * 0.4 / 1.4)
+    assert mx.best_f1(np.zeros(2), np.zeros(2)) == 0.0
