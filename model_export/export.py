@@ -27,7 +27,7 @@ import os
 import tempfile
 import time
 from collections.abc import Iterable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
@@ -36,7 +36,7 @@ import numpy as np
 import onnxruntime as ort
 import torch
 
-from model_export.nets.pointnet2 import lowest_index_ties
+from model_export.nets.pointnet2 import exact_distances, lowest_index_ties
 from service.geometry.sampling import fps_with_padding
 from service.inference.manifest import (
     INPUT_NAMES,
@@ -104,6 +104,8 @@ class ExportedGraph:
     optimized: bool
     inputs: tuple[TensorSpec, ...]
     outputs: tuple[TensorSpec, ...]
+    #: Distances from coordinate differences (``exact_distances``) rather than ``bmm``.
+    exact_distances: bool = False
 
 
 @dataclass
@@ -281,20 +283,26 @@ def check_parity(
 def export_with_parity(
     model: torch.nn.Module, num_points: int, scenes: Sequence[ParityScene], *, source: str
 ) -> tuple[ExportedGraph, ParityReport]:
-    """Export with the ONNX optimiser; if that graph fails parity, without it.
+    """Export with the ONNX optimiser; if that graph fails parity, without it; then both
+    again with ``exact_distances`` (float32 rounding of the ``bmm`` distance matrix can
+    swap two near-equal neighbours in one runtime and not the other).
 
-    Raises ``ParityError`` (naming both attempts) when neither graph matches torch.
+    Raises ``ParityError`` (naming every attempt) when no graph matches torch.
     """
     errors: list[str] = []
-    for optimize in (True, False):
-        graph = export_graph(model, num_points, optimize=optimize)
-        try:
-            report = check_parity(model, graph.onnx_bytes, scenes, source=source)
-        except ParityError as exc:
-            logger.warning("export with optimize=%s failed parity: %s", optimize, exc)
-            errors.append(f"optimize={optimize}: {exc}")
-            continue
-        return graph, report
+    for exact in (False, True):
+        for optimize in (True, False):
+            mode = exact_distances() if exact else contextlib.nullcontext()
+            with mode:
+                graph = export_graph(model, num_points, optimize=optimize)
+                try:
+                    report = check_parity(model, graph.onnx_bytes, scenes, source=source)
+                except ParityError as exc:
+                    logger.warning("export with optimize=%s, exact distances %s failed "
+                                   "parity: %s", optimize, exact, exc)
+                    errors.append(f"optimize={optimize} exact={exact}: {exc}")
+                    continue
+            return replace(graph, exact_distances=exact), report
     raise ParityError(" | ".join(errors))
 
 
@@ -433,7 +441,7 @@ def build_manifest(graph: ExportedGraph, parity: ParityReport, info: ExportInput
         torch_version=torch.__version__,
         parity=parity,
         exporter={"dynamo": True, "optimized": graph.optimized, "single_file": True,
-                  "candidates": info.candidates},
+                  "candidates": info.candidates, "exact_distances": graph.exact_distances},
         training=info.training,
     )
 

@@ -69,9 +69,31 @@ def top_k(values: Tensor, k: int, largest: bool) -> tuple[Tensor, Tensor]:
     return result.values, result.indices
 
 
+_EXACT_DISTANCES = False
+
+
+@contextmanager
+def exact_distances() -> Iterator[None]:
+    """Within this block (tracing included) pairwise distances are formed from the
+    coordinate differences, squared and added in a fixed order: each step one exactly
+    rounded float32 operation, so torch and onnxruntime compute the same bits and rank
+    near-equal neighbours alike. About 2x slower in onnxruntime than the ``bmm`` form;
+    the export falls back to it only when the ``bmm`` graph fails parity."""
+    global _EXACT_DISTANCES
+    previous, _EXACT_DISTANCES = _EXACT_DISTANCES, True
+    try:
+        yield
+    finally:
+        _EXACT_DISTANCES = previous
+
+
 def square_distance_unclamped(a: Tensor, b: Tensor) -> Tensor:
     """Pairwise squared distances (B, S, 3), (B, N, 3) -> (B, S, N); rounding can make
     entries near 0 slightly negative, which only comparisons and ``top_k`` tolerate."""
+    if _EXACT_DISTANCES:
+        diff = a.unsqueeze(2) - b.unsqueeze(1)
+        dx, dy, dz = diff[..., 0], diff[..., 1], diff[..., 2]
+        return dx * dx + dy * dy + dz * dz
     # One bmm on augmented vectors, [a, |a|^2, 1] . [-2b, 1, |b|^2], so the (B, S, N)
     # result is allocated once instead of once per term (measured 2x faster in
     # onnxruntime than forming the coordinate differences).
