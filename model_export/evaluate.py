@@ -318,6 +318,7 @@ def evaluate_checkpoints(checkpoints: Sequence[str | Path], data_root: str | Non
     out_dir.mkdir(parents=True, exist_ok=True)
     results: dict[str, NetworkResult] = {}
     rows: dict[str, dict[str, float]] = {}
+    own: dict[str | Path, dict[str, dict[str, float]]] = {}
     source = None
     for path in checkpoints:
         module, cfg, checkpoint = load_module(path)
@@ -327,15 +328,20 @@ def evaluate_checkpoints(checkpoints: Sequence[str | Path], data_root: str | Non
                     checkpoint.get("step"), len(source))
         result = evaluate_network(module, cfg, source, max_scenes)
         results[name] = result
-        own = network_rows(name, result)
-        rows.update(own)
-        beside = Path(path).parent / "evaluation.json"
-        beside.write_text(json.dumps({"split": split, "checkpoint": Path(path).name,
-                                      "rows": own}, indent=2, allow_nan=True) + "\n")
+        own[path] = network_rows(name, result)
+        rows.update(own[path])
     rows.update(equal_unique_rows(results))
     has_depth = source is not None and len(source) > 0 and hasattr(source[0], "depth_mm")
     if analytic and has_depth:
         rows["analytic"] = analytic_baseline(source, max_scenes)
+    # Each model's rows, with the analytic policy's on the same scenes, beside its
+    # checkpoint (where the export finds them for the manifest and model card).
+    for path, model_rows in own.items():
+        if "analytic" in rows:
+            model_rows = {**model_rows, "analytic": rows["analytic"]}
+        beside = Path(path).parent / "evaluation.json"
+        beside.write_text(json.dumps({"split": split, "checkpoint": Path(path).name,
+                                      "rows": model_rows}, indent=2, allow_nan=True) + "\n")
     report = {"split": split, "checkpoints": [str(Path(c).name) for c in checkpoints],
               "rows": rows}
     (out_dir / "evaluation.json").write_text(json.dumps(report, indent=2) + "\n")
