@@ -56,10 +56,13 @@ def test_onnxruntime_matches_torch_with_dynamic_batch(sampler, overrides, tiny_c
 def test_parity_holds_on_a_cloud_full_of_distance_ties(sampler, tiny_cfg, tmp_path):
     """Points on a 5 mm lattice, most of them twice (as cyclic padding repeats a small
     cloud): many neighbour distances tie exactly, and copies score alike. torch's
-    ``topk`` leaves their order open; in ``lowest_index_ties`` the reference takes ONNX
-    TopK's order, and matches."""
-    from model_export.nets.pointnet2 import lowest_index_ties
+    ``topk`` leaves the order of ties open, and the ``bmm`` distance matrix turns exact
+    ties into near-ties that each runtime rounds its own way; with ``exact_distances``
+    (the export's fallback) and ``lowest_index_ties`` the reference takes ONNX TopK's
+    order, and matches."""
+    from model_export.nets.pointnet2 import exact_distances, lowest_index_ties
 
+    torch.manual_seed(11)
     net = GraspNet.from_config(tiny_cfg(sampler))
     rng = np.random.default_rng(5)
     grid = np.round(rng.uniform([0, 0, 0], [0.2, 0.15, 0.03], (160, 3)) / 0.005) * 0.005
@@ -71,12 +74,13 @@ def test_parity_holds_on_a_cloud_full_of_distance_ties(sampler, tiny_cfg, tmp_pa
     net(torch.cat([points, points + 0.003]), torch.cat([normals, normals]))
     net.eval()
     path = tmp_path / "model.onnx"
-    torch.onnx.export(net, (points, normals), str(path), dynamo=True, external_data=False,
-                      input_names=INPUT_NAMES, output_names=OUTPUT_NAMES)
+    with exact_distances():
+        torch.onnx.export(net, (points, normals), str(path), dynamo=True, external_data=False,
+                          input_names=INPUT_NAMES, output_names=OUTPUT_NAMES)
+        with torch.no_grad(), lowest_index_ties():
+            want = [t.numpy() for t in net(points, normals)]
     session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
     got = session.run(OUTPUT_NAMES, {"points": points.numpy(), "normals": normals.numpy()})
-    with torch.no_grad(), lowest_index_ties():
-        want = [t.numpy() for t in net(points, normals)]
     # The same points: copies of one point score alike up to rounding, so which copy
     # comes first is not defined; its coordinates are.
     np.testing.assert_array_equal(xyz[got[1][0]], xyz[want[1][0]])
