@@ -91,8 +91,11 @@ def square_distance_unclamped(a: Tensor, b: Tensor) -> Tensor:
     """Pairwise squared distances (B, S, 3), (B, N, 3) -> (B, S, N); rounding can make
     entries near 0 slightly negative, which only comparisons and ``top_k`` tolerate."""
     if _EXACT_DISTANCES:
-        diff = a.unsqueeze(2) - b.unsqueeze(1)
-        dx, dy, dz = diff[..., 0], diff[..., 1], diff[..., 2]
+        # One (B, S, N) difference per coordinate, from (B, S, 1) and (B, 1, N) slices:
+        # no (B, S, N, 3) tensor to slice apart.
+        dx = a[..., 0:1] - b[..., 0].unsqueeze(1)
+        dy = a[..., 1:2] - b[..., 1].unsqueeze(1)
+        dz = a[..., 2:3] - b[..., 2].unsqueeze(1)
         return dx * dx + dy * dy + dz * dz
     # One bmm on augmented vectors, [a, |a|^2, 1] . [-2b, 1, |b|^2], so the (B, S, N)
     # result is allocated once instead of once per term (measured 2x faster in
