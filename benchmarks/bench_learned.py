@@ -150,8 +150,10 @@ def print_stages(title: str, columns: dict[str, dict[str, list[float]]]) -> None
 
 
 def time_server(model_dir: Path, data: list[tuple[bytes, np.ndarray]], repeats: int,
-                policy: str | None) -> list[float]:
-    """Wall milliseconds of ``POST /v1/predict`` through the app, in-process."""
+                policy: str | None) -> tuple[list[float], list[float]]:
+    """Wall milliseconds of ``POST /v1/predict`` through the app, in-process, and the
+    route's own ``timings_ms["total"]`` of each answer (handler entry to response built:
+    without the body's JSON parsing and the in-process transport)."""
     from starlette.exceptions import StarletteDeprecationWarning
 
     with warnings.catch_warnings():
@@ -174,6 +176,7 @@ def time_server(model_dir: Path, data: list[tuple[bytes, np.ndarray]], repeats: 
             body["policy"] = policy
         bodies.append(json.dumps(body).encode())
     walls: list[float] = []
+    in_route: list[float] = []
     with TestClient(create_app(Settings(model_dir=model_dir, log_level="WARNING"))) as client:
         headers = {"content-type": "application/json"}
         for body in bodies:
@@ -185,7 +188,8 @@ def time_server(model_dir: Path, data: list[tuple[bytes, np.ndarray]], repeats: 
                 walls.append((time.perf_counter() - start) * 1e3)
                 if response.status_code != 200:
                     raise SystemExit(f"server answered {response.status_code}: {response.text}")
-    return walls
+                in_route.append(float(response.json()["timings_ms"]["total"]))
+    return walls, in_route
 
 
 def export_network(num_points: int, out_dir: Path, preprocess: dict | None = None) -> Path:
@@ -289,11 +293,15 @@ def main(argv: list[str] | None = None) -> int:
         if not args.no_server:
             server: dict[str, dict[str, float]] = {}
             for name, policy in (("learned", None), ("analytic", "analytic")):
-                walls = time_server(model_dir, data, args.repeats, policy)
-                server[name] = {"p50": percentile(walls, 50), "p99": percentile(walls, 99)}
-            print("\nserver, POST /v1/predict in-process, decode to response (ms)")
+                walls, in_route = time_server(model_dir, data, args.repeats, policy)
+                server[name] = {"p50": percentile(walls, 50), "p99": percentile(walls, 99),
+                                "route_p50": percentile(in_route, 50),
+                                "route_p99": percentile(in_route, 99)}
+            print("\nserver, POST /v1/predict in-process, decode to response (ms); 'route' = "
+                  "the answer's timings_ms.total (handler entry to response built)")
             for name, figures in server.items():
-                print(f"  {name:<10} p50 {figures['p50']:7.1f}   p99 {figures['p99']:7.1f}")
+                print(f"  {name:<10} p50 {figures['p50']:7.1f}   p99 {figures['p99']:7.1f}"
+                      f"   route p50 {figures['route_p50']:7.1f}   p99 {figures['route_p99']:7.1f}")
             report["server"] = server
 
         sizes = [int(p) for p in args.points.split(",") if p.strip()]
