@@ -223,48 +223,44 @@ def flatmap_body(context, body):
     return st.just(body)
 
 
-@schema.parametrize()
-@settings(
+#: Hypothesis settings of every fuzzing run: no deadline (a predict takes tens of ms),
+#: and the health checks that large image bodies and schema filtering trip are off.
+FUZZ_SETTINGS = settings(
     deadline=None,
     suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much,
                            HealthCheck.data_too_large],
 )
-def test_api_conforms_to_its_schema(case):
+
+
+def _call_and_count(case, tag: str = ""):
+    """Send ``case``, validate the answer against the schema (no 5xx allowed), and count
+    it under ``tag`` + the operation's label and its status."""
     response = case.call_and_validate(
         excluded_checks=[not_a_server_error], additional_checks=[no_server_error]
     )
-    SENT[case.operation.label] += 1
+    SENT[tag + case.operation.label] += 1
     STATUSES[response.status_code] += 1
+    return response
+
+
+@schema.parametrize()
+@FUZZ_SETTINGS
+def test_api_conforms_to_its_schema(case):
+    _call_and_count(case)
 
 
 @decodable_schema.parametrize()
-@settings(
-    deadline=None,
-    suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much,
-                           HealthCheck.data_too_large],
-)
+@FUZZ_SETTINGS
 def test_predict_with_decodable_images_conforms_to_its_schema(case):
-    response = case.call_and_validate(
-        excluded_checks=[not_a_server_error], additional_checks=[no_server_error]
-    )
-    SENT["decodable " + case.operation.label] += 1
-    STATUSES[response.status_code] += 1
+    response = _call_and_count(case, "decodable ")
     if response.status_code == 200:
         DECODABLE_OK.update(["200", "with grasps" if response.json()["grasps"] else "empty"])
 
 
 @auth_schema.parametrize()
-@settings(
-    deadline=None,
-    suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much,
-                           HealthCheck.data_too_large],
-)
+@FUZZ_SETTINGS
 def test_api_with_auth_on_conforms_to_its_schema(case):
-    response = case.call_and_validate(
-        excluded_checks=[not_a_server_error], additional_checks=[no_server_error]
-    )
-    SENT["auth " + case.operation.label] += 1
-    STATUSES[response.status_code] += 1
+    response = _call_and_count(case, "auth ")
     AUTH_STATUSES[response.status_code] += 1
 
 
