@@ -72,6 +72,48 @@ def dominant_plane(
     return Plane(normal=normal, offset=offset, inliers=inliers)
 
 
+def camera_facing_plane(
+    points_m: np.ndarray,
+    distance_m: float,
+    rng: np.random.Generator,
+    *,
+    iterations: int = 200,
+    min_inlier_fraction: float = 0.1,
+) -> Plane | None:
+    """``dominant_plane`` of camera-frame points, its normal oriented toward the camera
+    at the origin (n . 0 + d > 0), or None."""
+    plane = dominant_plane(points_m, distance_m, rng, iterations=iterations,
+                           min_inlier_fraction=min_inlier_fraction)
+    if plane is not None and plane.offset < 0:
+        plane = Plane(normal=-plane.normal, offset=-plane.offset, inliers=plane.inliers)
+    return plane
+
+
+def is_support(
+    plane: Plane,
+    points_m: np.ndarray,
+    up: np.ndarray | None,
+    distance_m: float,
+    *,
+    max_tilt_deg: float = 30.0,
+    max_below_fraction: float = 0.05,
+) -> bool:
+    """Whether ``plane`` can be what ``points_m`` (N, 3) rest on: within ``max_tilt_deg``
+    of ``up`` (not checked when None) and at most ``max_below_fraction`` of the points
+    more than ``2 * distance_m`` beneath it, on the side away from ``up`` (or from the
+    plane's own normal when ``up`` is None). A large object's top face seen with the
+    table around it is not a support."""
+    side = 1.0
+    if up is not None:
+        up = np.asarray(up, dtype=np.float64)
+        cos = float(plane.normal @ up) / max(float(np.linalg.norm(up)), 1e-12)
+        if np.degrees(np.arccos(min(1.0, abs(cos)))) > max_tilt_deg:
+            return False
+        side = 1.0 if cos >= 0 else -1.0
+    below = np.mean(plane.signed_distance(points_m) * side < -2.0 * distance_m)
+    return bool(below <= max_below_fraction)
+
+
 def find_support(
     points_cam_m: np.ndarray,
     up_cam: np.ndarray | None,
@@ -83,30 +125,13 @@ def find_support(
     max_tilt_deg: float = 30.0,
     max_below_fraction: float = 0.05,
 ) -> Plane | None:
-    """The supporting surface (table, bin floor) of a camera-frame view, or None.
-
-    The dominant plane of ``points_cam_m`` (N, 3), its normal oriented toward the camera
-    at the origin, accepted as the support only when it is within ``max_tilt_deg`` of
-    ``up_cam`` (skipped when None: no extrinsics) and at most ``max_below_fraction`` of
-    the points lie more than ``2 * distance_m`` beneath it (a large object's top face
-    seen with the table around it is not a support).
-    """
+    """The supporting surface (table, bin floor) of a camera-frame view, or None: the
+    ``camera_facing_plane`` of ``points_cam_m`` (N, 3) when ``is_support`` accepts it."""
     points = np.asarray(points_cam_m, dtype=np.float64).reshape(-1, 3)
-    plane = dominant_plane(points, distance_m, rng, iterations=iterations,
-                           min_inlier_fraction=min_inlier_fraction)
-    if plane is None:
-        return None
-    if plane.offset < 0:
-        # Orient the normal toward the camera at the origin: n . 0 + d > 0.
-        plane = Plane(normal=-plane.normal, offset=-plane.offset, inliers=plane.inliers)
-    side = 1.0
-    if up_cam is not None:
-        up = np.asarray(up_cam, dtype=np.float64)
-        cos = float(plane.normal @ up) / max(float(np.linalg.norm(up)), 1e-12)
-        if np.degrees(np.arccos(min(1.0, abs(cos)))) > max_tilt_deg:
-            return None
-        side = 1.0 if cos >= 0 else -1.0
-    below = np.mean(plane.signed_distance(points) * side < -2.0 * distance_m)
-    if below > max_below_fraction:
+    plane = camera_facing_plane(points, distance_m, rng, iterations=iterations,
+                                min_inlier_fraction=min_inlier_fraction)
+    if plane is None or not is_support(plane, points, up_cam, distance_m,
+                                       max_tilt_deg=max_tilt_deg,
+                                       max_below_fraction=max_below_fraction):
         return None
     return plane

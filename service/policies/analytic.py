@@ -48,7 +48,7 @@ from scipy.spatial import cKDTree
 
 from service.geometry.camera import backproject
 from service.geometry.normals import depth_image_normals
-from service.geometry.plane import Plane, dominant_plane
+from service.geometry.plane import Plane, camera_facing_plane, is_support
 from service.geometry.preprocess import Cloud, PreprocessParams
 from service.geometry.sampling import farthest_point_sampling
 from service.scoring.suction import (
@@ -311,13 +311,10 @@ class AnalyticPolicy:
         """(up (3,) camera frame, warnings, support plane or None)."""
         p = self.params
         scene = self._scene_points(cloud)
-        plane = dominant_plane(
+        plane = camera_facing_plane(
             scene, p.support_distance_m, rng,
             iterations=p.ransac_iterations, min_inlier_fraction=p.support_min_fraction,
         )
-        if plane is not None and plane.offset < 0:
-            # Orient the normal toward the camera at the origin: n . 0 + d > 0.
-            plane = Plane(normal=-plane.normal, offset=-plane.offset, inliers=plane.inliers)
         warnings: list[str] = []
         if cloud.frame == "base":
             up = cloud.T_base_cam[:3, :3].T @ np.array([0.0, 0.0, 1.0])
@@ -327,14 +324,9 @@ class AnalyticPolicy:
         else:
             up = np.array([0.0, -1.0, 0.0])
             warnings.append(WARN_UP_FROM_CAMERA)
-        if plane is None:
-            return up, warnings, None
-        tilt = math.degrees(math.acos(min(1.0, abs(float(plane.normal @ up)))))
-        # A support has (almost) nothing below it: a large object's top face seen with
-        # the table around it is not one.
-        below = np.mean(plane.signed_distance(scene) * np.sign(plane.normal @ up)
-                        < -2 * p.support_distance_m)
-        if tilt > p.support_max_tilt_deg or below > p.support_max_below_fraction:
+        if plane is None or not is_support(plane, scene, up, p.support_distance_m,
+                                           max_tilt_deg=p.support_max_tilt_deg,
+                                           max_below_fraction=p.support_max_below_fraction):
             return up, warnings, None
         return up, warnings, plane
 

@@ -25,7 +25,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from service.geometry.normals import plane_fit_normals
-from service.geometry.plane import dominant_plane
+from service.geometry.plane import camera_facing_plane
 from service.geometry.preprocess import Cloud, PreprocessParams, sample_network_input
 from service.geometry.sampling import fps_with_padding
 from service.inference.manifest import ModelBundle
@@ -87,14 +87,12 @@ def camera_up(points_cam_m: np.ndarray) -> tuple[np.ndarray, str]:
     from above), else the camera's -y.
     """
     rng = np.random.default_rng(SUPPORT_RANSAC_SEED)
-    plane = dominant_plane(points_cam_m, SUPPORT_DISTANCE_M, rng,
-                           iterations=SUPPORT_RANSAC_ITERATIONS,
-                           min_inlier_fraction=SUPPORT_MIN_FRACTION)
+    plane = camera_facing_plane(points_cam_m, SUPPORT_DISTANCE_M, rng,
+                                iterations=SUPPORT_RANSAC_ITERATIONS,
+                                min_inlier_fraction=SUPPORT_MIN_FRACTION)
     if plane is None:
         return CAMERA_UP.copy(), WARN_UP_FROM_CAMERA
-    # The camera sits at the origin: n . 0 + d > 0 puts it on the normal's side.
-    normal = plane.normal if plane.offset >= 0 else -plane.normal
-    return normal / np.linalg.norm(normal), WARN_UP_FROM_PLANE
+    return plane.normal / np.linalg.norm(plane.normal), WARN_UP_FROM_PLANE
 
 
 def unique_best(indices: np.ndarray, scores: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
