@@ -19,6 +19,8 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 #: Samplers a run can train on top of the backbone.
 SamplerKind = Literal["selection", "chamfer", "none"]
+#: Parts of the network a run can keep fixed at the weights it starts from.
+FrozenPart = Literal["backbone", "classifier"]
 
 
 class _Strict(BaseModel):
@@ -140,6 +142,9 @@ class LossConfig(_Strict):
     sample_ce_weight: float = Field(default=1.0, ge=0.0)
     sample_mse_weight: float = Field(default=1.0, ge=0.0)
     sampling_weight: float = Field(default=1.0, ge=0.0)
+    #: Weight of the reverse of the sample MSE: each labelled grasp point against its
+    #: nearest sampled point, so the M samples spread over every grasp region.
+    sample_spread_weight: float = Field(default=0.0, ge=0.0)
     simplification_weight: float = Field(default=1.0, ge=0.0)
     projection_weight: float = Field(default=0.1, ge=0.0)
     single_point_weight: float = Field(default=1.0, ge=0.0)
@@ -201,7 +206,22 @@ class TrainConfig(_Strict):
     eval_every: int = Field(default=200, gt=0)
     checkpoint_every: int = Field(default=200, gt=0)
     progress_bar: bool = True
+    #: Validation metric (higher is better) that picks best.pt: a key of the flat
+    #: validation record, e.g. ``classifier_average_precision`` or ``sampler_coverage``.
+    best_metric: str = "classifier_average_precision"
     num_threads: int = Field(default=0, ge=0)  # 0: leave torch's default
+    #: A checkpoint whose weights start the run: every tensor whose name and shape match
+    #: is copied, the rest starts fresh (e.g. a trained backbone and classifier under a
+    #: new sampler). Ignored when resuming, whose checkpoint holds every weight.
+    init_from: str | None = None
+    #: Parts kept at their starting weights: no gradient, batch norm in eval mode.
+    freeze: tuple[FrozenPart, ...] = ()
+
+    @model_validator(mode="after")
+    def _frozen_parts_are_trained(self) -> TrainConfig:
+        if self.freeze and self.init_from is None:
+            raise ValueError("freeze needs init_from: frozen parts would keep random weights")
+        return self
 
     @property
     def num_samples(self) -> int:

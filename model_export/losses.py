@@ -130,11 +130,30 @@ def simplification_loss(generated: Tensor, reference: Tensor, mask: Tensor,
         return generated.sum() * 0.0
     sq = square_distance(generated, reference)  # (B, M, N)
     gen_to_ref = robust_sq(sq.masked_fill(~mask.unsqueeze(1), FAR_M2).amin(dim=2), scale_m)
-    ref_to_gen = robust_sq(sq.amin(dim=1), scale_m)  # (B, N)
-    count = mask.sum(dim=1).clamp_min(1).to(sq.dtype)
-    ref_term = (ref_to_gen * mask).sum(dim=1) / count
-    per_scene = ref_term + gen_to_ref.mean(dim=1) + gen_to_ref.amax(dim=1)
+    per_scene = (_reference_to_nearest(sq, mask, scale_m) + gen_to_ref.mean(dim=1)
+                 + gen_to_ref.amax(dim=1))
     return per_scene[valid].mean()
+
+
+def _reference_to_nearest(sq: Tensor, mask: Tensor, scale_m: float) -> Tensor:
+    """Mean over each scene's masked-in reference points of rho(distance to the nearest
+    sample); sq (B, M, N) sample-to-reference squared distances, mask (B, N) -> (B,)."""
+    ref_to_sample = robust_sq(sq.amin(dim=1), scale_m)  # (B, N)
+    count = mask.sum(dim=1).clamp_min(1).to(sq.dtype)
+    return (ref_to_sample * mask).sum(dim=1) / count
+
+
+def sample_spread_loss(sample_xyz: Tensor, xyz: Tensor, positives: Tensor,
+                       scale_m: float) -> Tensor:
+    """The reverse of eq. 6.9: each labelled grasp point against its nearest sampled
+    point, averaged over scenes with positives. Eq. 6.9 alone is smallest when every
+    sample sits on the one easiest grasp point; this term is smallest when the samples
+    reach every grasp region, which is what coverage and unique points measure."""
+    valid = positives.any(dim=1)
+    if not bool(valid.any()):
+        return sample_xyz.sum() * 0.0
+    sq = square_distance(sample_xyz, xyz)  # (B, M, N)
+    return _reference_to_nearest(sq, positives, scale_m)[valid].mean()
 
 
 def single_point_loss(logits: Tensor, labels: Tensor) -> Tensor:
@@ -177,6 +196,10 @@ def total_loss(outputs: TrainOutputs, quality: Tensor, labels: Tensor, cfg: Trai
                                                   w.distance_scale_m)
         loss = loss + w.sample_ce_weight * terms["sample_ce"]
         loss = loss + w.sample_mse_weight * terms["sample_mse"]
+        if w.sample_spread_weight > 0:
+            terms["sample_spread"] = sample_spread_loss(outputs.sample_xyz, xyz, labels,
+                                                        w.distance_scale_m)
+            loss = loss + w.sample_spread_weight * terms["sample_spread"]
         if outputs.sample_index is None:
             terms["sampling"] = sampling_loss(outputs.sample_weights)
             loss = loss + w.sampling_weight * terms["sampling"]

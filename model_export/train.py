@@ -11,7 +11,7 @@ Output directory layout::
 
     config.yaml           the typed config of the run
     log.jsonl             {"kind": "train" | "val", "step": ..., ...} one per line
-    last.pt, best.pt      the latest checkpoint, the best by validation F1
+    last.pt, best.pt      the latest checkpoint, the best by ``best_metric`` on validation
     step_000200.pt ...    the last ``KEEP_CHECKPOINTS`` periodic checkpoints
     loss.png, precision_recall_val.png
 """
@@ -61,8 +61,6 @@ LAST_CHECKPOINT = "last.pt"
 BEST_CHECKPOINT = "best.pt"
 #: Independent random streams drawn per (step, rank).
 BATCH_STREAM, NOISE_STREAM = 0, 1
-#: Validation metric that picks best.pt.
-BEST_METRIC = "classifier_average_precision"
 
 
 @dataclass
@@ -148,6 +146,27 @@ def save_checkpoint(path: Path, module: GraspTrainModule, optimizer, scheduler, 
     os.replace(tmp, path)
 
 
+def initialise_from(module: GraspTrainModule, path: str | Path) -> int:
+    """Copy into ``module`` every tensor of checkpoint ``path`` whose name and shape
+    match (``TrainConfig.init_from``); returns how many were copied.
+
+    Raises:
+        ValueError: a part the run freezes would not be wholly copied, so it would stay
+            frozen at random weights.
+    """
+    saved = torch.load(path, map_location="cpu", weights_only=False)["model"]
+    own = module.state_dict()
+    matching = {k: v for k, v in saved.items() if k in own and own[k].shape == v.shape}
+    for part in module.frozen:
+        prefix = f"net.{part}."
+        missing = [k for k in own if k.startswith(prefix) and k not in matching]
+        if missing:
+            raise ValueError(f"init_from {path}: frozen part {part!r} lacks {missing[0]} "
+                             f"(and {len(missing) - 1} more) with a matching shape")
+    module.load_state_dict(matching, strict=False)
+    return len(matching)
+
+
 def validation_metrics(module: GraspTrainModule, cfg: TrainConfig, source: SceneSource
                        ) -> tuple[dict[str, float], tuple[np.ndarray, np.ndarray]]:
     """Flat validation metrics (``classifier_f1``, ``sampler_coverage``, ...) and the
@@ -219,11 +238,15 @@ def train(cfg: TrainConfig, resume: str | Path | None = None,
     is_main = rank == 0
     torch.manual_seed(cfg.seed)
     module = GraspTrainModule(cfg)
-    optimizer = build_optimizer(module.parameters(), cfg.optim)
-    scheduler = build_scheduler(optimizer, cfg)
-    start_step, wall_time_s, best_value = 0, 0.0, -math.inf
     if resume == "auto":
         resume = out_dir / LAST_CHECKPOINT if (out_dir / LAST_CHECKPOINT).is_file() else None
+    if resume is None and cfg.init_from is not None:
+        copied = initialise_from(module, cfg.init_from)
+        if is_main:
+            logger.info("started %d tensors from %s", copied, cfg.init_from)
+    optimizer = build_optimizer([p for p in module.parameters() if p.requires_grad], cfg.optim)
+    scheduler = build_scheduler(optimizer, cfg)
+    start_step, wall_time_s, best_value = 0, 0.0, -math.inf
     if resume is not None:
         checkpoint = torch.load(resume, map_location="cpu", weights_only=False)
         saved = TrainConfig.from_dict(checkpoint["config"])
@@ -316,7 +339,7 @@ def train(cfg: TrainConfig, resume: str | Path | None = None,
             result.val_metrics = val
             with log_path.open("a") as fh:
                 fh.write(_json_line({"kind": "val", "step": done, **val}) + "\n")
-            value = val.get(BEST_METRIC, float("nan"))
+            value = val.get(cfg.best_metric, float("nan"))
             precision, recall, _ = precision_recall_curve(scores, labels)
             plot_precision_recall({f"step {done}": (precision, recall)},
                                   out_dir / "precision_recall_val.png")

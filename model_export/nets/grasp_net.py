@@ -93,6 +93,18 @@ class GraspTrainModule(nn.Module):
         self.net = GraspNet.from_config(cfg)
         self.single_point = (SinglePointScorer(cfg.single_point) if cfg.single_point.enabled
                              else None)
+        #: Parts of ``net`` kept fixed (``TrainConfig.freeze``).
+        self.frozen: tuple[str, ...] = tuple(cfg.freeze)
+        for part in self.frozen:
+            getattr(self.net, part).requires_grad_(False)
+
+    def train(self, mode: bool = True) -> GraspTrainModule:
+        """As ``nn.Module.train``, but frozen parts stay in eval mode, so their batch-norm
+        statistics stay those they were trained with."""
+        super().train(mode)
+        for part in self.frozen:
+            getattr(self.net, part).eval()
+        return self
 
     def forward(self, points: Tensor, normals: Tensor, selection_noise: Tensor | None = None,
                 candidates: Tensor | None = None) -> TrainOutputs:
@@ -100,7 +112,8 @@ class GraspTrainModule(nn.Module):
         (B, C) int64 for the single-point scorer or None."""
         net = self.net
         xyz = centre_cloud(points)
-        features = net.backbone(points, normals)
+        with torch.set_grad_enabled(torch.is_grad_enabled() and "backbone" not in self.frozen):
+            features = net.backbone(points, normals)
         logits = net.classifier(features)
         weights = index = sample_xyz = sample_logits = generated = t2 = None
         if isinstance(net.sampler, SelectionSampler):

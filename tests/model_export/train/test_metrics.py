@@ -11,6 +11,7 @@ from model_export.losses import (
     best_point_mask,
     quality_loss,
     robust_sq,
+    sample_spread_loss,
     sample_to_label_mse,
     sampling_loss,
     simplification_loss,
@@ -114,6 +115,22 @@ def test_sample_mse_skips_scenes_without_positives():
     samples = xyz[:, [0]]
     got = sample_to_label_mse(samples, xyz, positives, 0.01)
     assert float(got) == pytest.approx(math.sqrt(2) - 1, rel=1e-4)  # scene 0 only, d = 1 cm
+
+
+def test_sample_spread_penalises_samples_crowded_on_one_grasp_point():
+    # Positives at x = 1 and 2 cm (LABELS); eq. 6.9 is 0 for both choices below, the
+    # spread term only when every positive has a sample on it.
+    xyz = torch.tensor(LINE, dtype=torch.float32).unsqueeze(0)
+    positives = torch.tensor([LABELS.tolist()])
+    crowded, spread = xyz[:, [1, 1]], xyz[:, [1, 2]]
+    s = 0.01
+    for samples in (crowded, spread):
+        assert float(sample_to_label_mse(samples, xyz, positives, s)) == pytest.approx(0.0)
+    want = (0.0 + (math.sqrt(2) - 1)) / 2  # positive at 2 cm is 1 cm from its nearest sample
+    assert float(sample_spread_loss(crowded, xyz, positives, s)) == pytest.approx(want, rel=1e-4)
+    assert float(sample_spread_loss(spread, xyz, positives, s)) == pytest.approx(0.0, abs=1e-6)
+    none = torch.zeros_like(positives)
+    assert float(sample_spread_loss(crowded, xyz, none, s)) == 0.0
 
 
 def test_top_m_loss_falls_when_the_best_point_is_ranked_first():

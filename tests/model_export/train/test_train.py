@@ -6,6 +6,7 @@ import pytest
 import torch
 
 from model_export.config import TrainConfig, load_config
+from model_export.nets.grasp_net import GraspTrainModule
 from model_export.train import spawn_local, train
 from model_export.train_data import stream_indices
 
@@ -80,6 +81,46 @@ def test_checkpoint_carries_what_export_reads(tiny_run):
     assert {"model", "optimizer", "scheduler", "rng", "step", "quality_threshold",
             "wall_time_s", "metrics"} <= set(ckpt)
     assert any(k.startswith("net.backbone.") for k in ckpt["model"])
+
+
+def test_freeze_needs_a_checkpoint_to_start_from(tiny_run):
+    with pytest.raises(ValueError, match="init_from"):
+        tiny_run(freeze=["backbone"])
+
+
+def test_sampler_trains_on_a_frozen_backbone_and_classifier(tiny_run):
+    # A classifier-only run, then a selection sampler trained on top of it with both
+    # parts frozen: they (batch-norm statistics included) end exactly as they started,
+    # the sampler moves.
+    base = tiny_run("base", sampler="none", steps=4, checkpoint_every=4, eval_every=100)
+    train(base)
+    start = Path(base.output_dir) / "last.pt"
+    cfg = tiny_run("sampler", init_from=str(start), freeze=["backbone", "classifier"],
+                   steps=4, checkpoint_every=4, eval_every=4,
+                   **{"loss.sample_spread_weight": 1.0})
+    result = train(cfg)
+    assert "sample_spread" in result.train_terms
+    before = torch.load(start, weights_only=False)["model"]
+    after = torch.load(Path(cfg.output_dir) / "last.pt", weights_only=False)["model"]
+    frozen = [k for k in before if k.startswith(("net.backbone.", "net.classifier."))]
+    assert frozen and any("running_mean" in k for k in frozen)
+    for key in frozen:
+        assert torch.equal(before[key], after[key]), key
+    fresh = tiny_run("fresh", steps=1)
+    torch.manual_seed(fresh.seed)
+    untrained = GraspTrainModule(fresh).state_dict()
+    sampler = [k for k in after if k.startswith("net.sampler.") and after[k].is_floating_point()]
+    assert any(not torch.equal(after[k], untrained[k]) for k in sampler)
+
+
+def test_init_from_refuses_a_checkpoint_without_the_frozen_part(tiny_run):
+    base = tiny_run("base", steps=2, checkpoint_every=2, eval_every=100)
+    train(base)
+    wide = {"classifier.hidden_widths": [24, 8]}  # the checkpoint's classifier is [16, 8]
+    cfg = tiny_run("other", init_from=str(Path(base.output_dir) / "last.pt"),
+                   freeze=["classifier"], steps=2, **wide)
+    with pytest.raises(ValueError, match="frozen part 'classifier'"):
+        train(cfg)
 
 
 @pytest.mark.slow
