@@ -96,10 +96,12 @@ def test_sampler_trains_on_a_frozen_backbone_and_classifier(tiny_run):
     train(base)
     start = Path(base.output_dir) / "last.pt"
     cfg = tiny_run("sampler", init_from=str(start), freeze=["backbone", "classifier"],
-                   steps=4, checkpoint_every=4, eval_every=4,
+                   steps=4, checkpoint_every=4, eval_every=2, best_metric="sampler_coverage",
                    **{"loss.sample_spread_weight": 1.0})
     result = train(cfg)
     assert "sample_spread" in result.train_terms
+    best = torch.load(Path(cfg.output_dir) / "best.pt", weights_only=False)
+    assert best["best_value"] == best["metrics"]["sampler_coverage"]
     before = torch.load(start, weights_only=False)["model"]
     after = torch.load(Path(cfg.output_dir) / "last.pt", weights_only=False)["model"]
     frozen = [k for k in before if k.startswith(("net.backbone.", "net.classifier."))]
