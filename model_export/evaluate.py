@@ -319,6 +319,7 @@ def evaluate_checkpoints(checkpoints: Sequence[str | Path], data_root: str | Non
     results: dict[str, NetworkResult] = {}
     rows: dict[str, dict[str, float]] = {}
     own: dict[str | Path, dict[str, dict[str, float]]] = {}
+    models: dict[str, dict[str, Any]] = {}
     source = None
     for path in checkpoints:
         module, cfg, checkpoint = load_module(path)
@@ -328,6 +329,7 @@ def evaluate_checkpoints(checkpoints: Sequence[str | Path], data_root: str | Non
                     checkpoint.get("step"), len(source))
         result = evaluate_network(module, cfg, source, max_scenes)
         results[name] = result
+        models[name] = {"checkpoint": str(path), "step": checkpoint.get("step")}
         own[path] = network_rows(name, result)
         rows.update(own[path])
     rows.update(equal_unique_rows(results))
@@ -343,7 +345,7 @@ def evaluate_checkpoints(checkpoints: Sequence[str | Path], data_root: str | Non
         beside.write_text(json.dumps({"split": split, "checkpoint": Path(path).name,
                                       "rows": model_rows}, indent=2, allow_nan=True) + "\n")
     report = {"split": split, "checkpoints": [str(Path(c).name) for c in checkpoints],
-              "rows": rows}
+              "models": models, "rows": rows}
     (out_dir / "evaluation.json").write_text(json.dumps(report, indent=2) + "\n")
     curves = {name: mx.precision_recall_curve(r.pr_scores, r.pr_labels)[:2]
               for name, r in results.items()}
@@ -351,7 +353,9 @@ def evaluate_checkpoints(checkpoints: Sequence[str | Path], data_root: str | Non
     plot_bars(rows, ("pick_success_top1", f"pick_success_any_of_{FALLBACK_ATTEMPTS}"),
               out_dir / "pick_success.png", "simulated pick success")
     md = [f"# Evaluation on split `{split}`", "",
-          "Thesis metrics (METHOD.md §6); distances in metres.", "", markdown_table(rows), "",
+          "Thesis metrics (METHOD.md §6); distances in metres.", "",
+          *[f"- `{name}`: `{m['checkpoint']}` (step {m['step']})" for name, m in models.items()],
+          "", markdown_table(rows), "",
           "![precision-recall](precision_recall.png)", "", "![pick success](pick_success.png)",
           ""]
     (out_dir / "report.md").write_text("\n".join(md))

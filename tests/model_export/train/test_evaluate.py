@@ -41,6 +41,9 @@ def test_evaluation_writes_every_row_and_report(two_checkpoints, tmp_path):
     for name in ("evaluation.json", "report.md", "precision_recall.png", "pick_success.png"):
         assert (out / name).is_file(), name
     assert "selection/sampler" in (out / "report.md").read_text()
+    # Which checkpoint each row prefix stands for (names can repeat across runs).
+    assert report["models"]["selection"]["checkpoint"] == str(two_checkpoints[0])
+    assert f"`{two_checkpoints[1]}`" in (out / "report.md").read_text()
     beside = json.loads((two_checkpoints[0].parent / "evaluation.json").read_text())
     assert "selection/classifier" in beside["rows"]
 
