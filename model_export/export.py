@@ -500,6 +500,12 @@ def render_model_card(manifest: Manifest, dataset_description: str) -> str:
         if isinstance(wall_s, int | float):
             lines.append(f"- training time: {wall_s / 60.0:.1f} min on this project's 2-core "
                          "CPU machine (the trainer's `wall_time_s`)")
+        start = manifest.training_config.get("init_from")
+        if start:
+            frozen = manifest.training_config.get("freeze") or []
+            lines.append(f"- started from the weights of `{start}` (that run's own training "
+                         "time is not counted above)"
+                         + (f"; frozen: {', '.join(frozen)}" if frozen else ""))
         lines += [f"- {key}: {_fmt(value)}" for key, value in sorted(manifest.training.items())]
     else:
         lines.append("- no training facts were recorded in the checkpoint")

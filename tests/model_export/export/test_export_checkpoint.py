@@ -43,6 +43,20 @@ def test_export_checkpoint_records_config_metrics_and_training(small_checkpoint,
     load_bundle(tmp_path / "bundle")
 
 
+def test_card_says_which_run_a_fine_tuned_model_started_from(small_checkpoint, tmp_path):
+    export_checkpoint(small_checkpoint, tmp_path / "plain")
+    assert "started from" not in (tmp_path / "plain" / "MODEL_CARD.md").read_text()
+    checkpoint = torch.load(small_checkpoint, weights_only=False)
+    checkpoint["config"] = {**checkpoint["config"], "init_from": "runs/base/best.pt",
+                            "freeze": ["backbone"]}
+    tuned = tmp_path / "tuned.pt"
+    torch.save(checkpoint, tuned)
+    export_checkpoint(tuned, tmp_path / "bundle")
+    card = (tmp_path / "bundle" / "MODEL_CARD.md").read_text()
+    assert "- started from the weights of `runs/base/best.pt`" in card
+    assert "frozen: backbone" in card
+
+
 def test_classifier_candidates_leave_the_sampler_out_and_take_the_best_scores(
         small_checkpoint, tmp_path):
     with_sampler, cfg, _ = load_checkpoint_network(small_checkpoint)
