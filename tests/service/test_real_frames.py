@@ -24,7 +24,10 @@ from scipy import ndimage
 
 from service.geometry.camera import CameraIntrinsics, backproject
 from service.geometry.plane import dominant_plane
+from service.inference.manifest import load_bundle
+from service.models import bundled_model_dir
 from service.policies.analytic import AnalyticPolicy
+from service.policies.learned import LearnedPolicy
 from service.predictor import Predictor
 from service.types import PredictParams
 
@@ -91,15 +94,23 @@ def report(name: str, hits: list[bool]) -> str:
     return line
 
 
-def test_top_grasp_in_the_bin_lands_on_an_object(suction_demo) -> None:
+def _policy(name: str):
+    if name == "analytic":
+        return AnalyticPolicy()
+    return LearnedPolicy(load_bundle(bundled_model_dir()))
+
+
+@pytest.mark.parametrize("policy", ["analytic", "learned"])
+def test_top_grasp_in_the_bin_lands_on_an_object(suction_demo, policy) -> None:
+    # The learned policy is the bundled model, trained on synthetic scenes only.
     depth, background, intrinsics = suction_demo
     roi = bin_floor_roi(background, intrinsics)
     assert 0.2 < roi.mean() < 0.6
-    predictor = Predictor({"analytic": AnalyticPolicy()}, "analytic")
+    predictor = Predictor({policy: _policy(policy)}, policy)
     out = predictor.predict(depth, intrinsics, np.eye(4), PredictParams(top_k=TOP_K, mask=roi))
     assert out.frame == "camera" and len(out.grasps) == TOP_K
     hits = [on_object(depth, background, g.pixel_uv) for g in out.grasps]
-    report("suction_demo, bin ROI", hits)
+    report(f"suction_demo, bin ROI, {policy}", hits)
     assert hits[0], f"top grasp at pixel {out.grasps[0].pixel_uv} is not on an object"
     assert np.mean(hits) >= 0.6
 
