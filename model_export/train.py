@@ -339,7 +339,10 @@ def train(cfg: TrainConfig, resume: str | Path | None = None,
             result.val_metrics = val
             with log_path.open("a") as fh:
                 fh.write(_json_line({"kind": "val", "step": done, **val}) + "\n")
-            value = val.get(cfg.best_metric, float("nan"))
+            if cfg.best_metric not in val:
+                raise ValueError(f"best_metric {cfg.best_metric!r} is not a validation figure "
+                                 f"of this run; it has: {', '.join(sorted(val))}")
+            value = val[cfg.best_metric]
             precision, recall, _ = precision_recall_curve(scores, labels)
             plot_precision_recall({f"step {done}": (precision, recall)},
                                   out_dir / "precision_recall_val.png")

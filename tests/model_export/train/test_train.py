@@ -115,6 +115,12 @@ def test_sampler_trains_on_a_frozen_backbone_and_classifier(tiny_run):
     assert any(not torch.equal(after[k], untrained[k]) for k in sampler)
 
 
+def test_an_unknown_best_metric_fails_at_the_first_validation(tiny_run):
+    cfg = tiny_run("typo", steps=2, eval_every=2, best_metric="classifier_avg_precision")
+    with pytest.raises(ValueError, match="classifier_average_precision"):
+        train(cfg)
+
+
 def test_init_from_refuses_a_checkpoint_without_the_frozen_part(tiny_run):
     base = tiny_run("base", steps=2, checkpoint_every=2, eval_every=100)
     train(base)
