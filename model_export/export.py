@@ -126,8 +126,7 @@ class ExportInputs:
     dataset_description: str = "synthetic parity clouds only (no dataset given)"
     training: dict[str, Any] = field(default_factory=dict)
     label_quality_threshold: float | None = None
-    #: Where the graph's candidates come from: the trained sampler ("sampler"), or the
-    #: M best classifier scores with the sampler left out ("classifier").
+    #: Where the graph's candidates come from (one of ``CANDIDATE_SOURCES``).
     candidates: str = "sampler"
 
 
@@ -464,6 +463,7 @@ def _baseline_value(manifest: Manifest, key: str) -> str:
 
 def render_model_card(manifest: Manifest, dataset_description: str) -> str:
     """A human-readable ``MODEL_CARD.md`` for ``manifest``."""
+    best_scored = manifest.exporter.get("candidates") == "classifier"
     lines = [
         f"# Model card: {manifest.name} {manifest.version}",
         "",
@@ -472,8 +472,7 @@ def render_model_card(manifest: Manifest, dataset_description: str) -> str:
         f"{manifest.opset}, onnxruntime {manifest.onnxruntime_version})",
         f"- input: {manifest.num_points} points with normals, base frame, farthest-point order",
         f"- output: a score in [0, 1] per point and {manifest.num_samples} candidates ("
-        + ("the best-scored points" if manifest.exporter.get("candidates") == "classifier"
-           else "the sampler's picks") + ")",
+        + ("the best-scored points" if best_scored else "the sampler's picks") + ")",
         "",
         "## Intended use",
         "",
@@ -513,7 +512,7 @@ def render_model_card(manifest: Manifest, dataset_description: str) -> str:
     if manifest.metrics and manifest.metrics_source:
         served = ("the classifier's best-scored points (the `classifier` rows; this graph "
                   "leaves the trained sampler out)"
-                  if manifest.exporter.get("candidates") == "classifier"
+                  if best_scored
                   else "the sampler's picks (the `sampler` rows); `classifier` rows rank "
                   "every point by its own score")
         lines += [f"From {manifest.metrics_source}. The service answers with {served}; the "
@@ -659,6 +658,9 @@ DATASET_CARD_FILE = "dataset.json"
 
 #: State-dict prefix of the sampler's weights in ``GraspNet``.
 SAMPLER_PREFIX = "sampler."
+#: Where an exported graph's M candidates come from: the trained sampler's picks, or the
+#: M best classifier scores with the sampler left out.
+CANDIDATE_SOURCES = ("sampler", "classifier")
 
 
 def _network_state(checkpoint: dict[str, Any]) -> dict[str, torch.Tensor]:
@@ -712,7 +714,7 @@ def load_checkpoint_network(checkpoint_path: Path, candidates: str = "sampler"
     elif candidates == "sampler":
         net_cfg = cfg
     else:
-        raise ExportError(f"candidates must be 'sampler' or 'classifier', got {candidates!r}")
+        raise ExportError(f"candidates must be one of {CANDIDATE_SOURCES}, got {candidates!r}")
     net = GraspNet.from_config(net_cfg)
     missing, unexpected = net.load_state_dict(state, strict=False)
     if missing or unexpected:

@@ -6,7 +6,12 @@ import argparse
 import logging
 import sys
 
-from model_export.export import DEFAULT_MODEL_NAME, DEFAULT_PARITY_SCENES, ExportError
+from model_export.export import (
+    CANDIDATE_SOURCES,
+    DEFAULT_MODEL_NAME,
+    DEFAULT_PARITY_SCENES,
+    ExportError,
+)
 
 COMMAND = "export"
 
@@ -31,7 +36,7 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
                         help="evaluation JSON (default: one found beside the checkpoint)")
     parser.add_argument("--parity-scenes", type=int, default=DEFAULT_PARITY_SCENES,
                         help=f"scenes for the parity check (default: {DEFAULT_PARITY_SCENES})")
-    parser.add_argument("--candidates", choices=("sampler", "classifier"), default="sampler",
+    parser.add_argument("--candidates", choices=CANDIDATE_SOURCES, default="sampler",
                         help="the graph's candidates: the trained sampler's picks, or the "
                         "classifier's M best-scored points with the sampler left out")
     parser.set_defaults(func=run)

@@ -6,7 +6,6 @@ import pytest
 import torch
 
 from model_export.config import TrainConfig, load_config
-from model_export.nets.grasp_net import GraspTrainModule
 from model_export.train import spawn_local, train
 from model_export.train_data import stream_indices
 
@@ -96,7 +95,7 @@ def test_sampler_trains_on_a_frozen_backbone_and_classifier(tiny_run):
     train(base)
     start = Path(base.output_dir) / "last.pt"
     cfg = tiny_run("sampler", init_from=str(start), freeze=["backbone", "classifier"],
-                   steps=4, checkpoint_every=4, eval_every=2, best_metric="sampler_coverage",
+                   steps=4, checkpoint_every=2, eval_every=2, best_metric="sampler_coverage",
                    **{"loss.sample_spread_weight": 1.0})
     result = train(cfg)
     assert "sample_spread" in result.train_terms
@@ -108,11 +107,10 @@ def test_sampler_trains_on_a_frozen_backbone_and_classifier(tiny_run):
     assert frozen and any("running_mean" in k for k in frozen)
     for key in frozen:
         assert torch.equal(before[key], after[key]), key
-    fresh = tiny_run("fresh", steps=1)
-    torch.manual_seed(fresh.seed)
-    untrained = GraspTrainModule(fresh).state_dict()
+    # Between its two periodic checkpoints the sampler's weights moved.
+    midway = torch.load(Path(cfg.output_dir) / "step_000002.pt", weights_only=False)["model"]
     sampler = [k for k in after if k.startswith("net.sampler.") and after[k].is_floating_point()]
-    assert any(not torch.equal(after[k], untrained[k]) for k in sampler)
+    assert sampler and any(not torch.equal(after[k], midway[k]) for k in sampler)
 
 
 def test_an_unknown_best_metric_fails_at_the_first_validation(tiny_run):
