@@ -377,5 +377,8 @@ def train(cfg: TrainConfig, resume: str | Path | None = None,
     if is_main:
         plot_loss_curves(log_path, out_dir / "loss.png")
     if created_group:
+        # Tear down together: a rank that leaves while rank 0 still writes its plots can
+        # abort in gloo's teardown ("terminate called without an active exception").
+        dist.barrier()
         dist.destroy_process_group()
     return result
