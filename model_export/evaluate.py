@@ -11,7 +11,10 @@ Rows (one per method):
 * ``<name>/sampler@U``: the same picks cut to their first U distinct points, U the
   smallest mean unique count of all samplers evaluated together (the thesis's fair
   comparison at an equal number of unique points);
-* ``analytic``: the service's analytic policy on the scene's depth image;
+* ``analytic``: the service's analytic policy on the scene's depth image: its ranked
+  candidates for the ranking metrics, and its seal-and-wrench quality at every point,
+  thresholded like the labels, for the classification metrics and the PR curve (how much
+  of the true-geometry label the observed cloud gives a hand-written scorer);
 * ``<name>/single_point``: the single-point scorer on fixed balanced candidates.
 
 The analytic policy runs on the same input cloud as the networks (the scene's points,
@@ -243,30 +246,71 @@ def record_cloud(scene: Any):
     )
 
 
-def analytic_baseline(source: SceneSource, max_scenes: int = 0) -> dict[str, float]:
+def analytic_point_scores(policy: Any, cloud: Any) -> np.ndarray:
+    """The analytic seal-and-wrench quality of every point of ``cloud`` (N,): the
+    policy's scorer run on all its eligible points instead of its FPS candidates, and
+    -1 where it scores nothing (the support, points without a usable normal)."""
+    from dataclasses import replace
+
+    exhaustive = type(policy)(replace(policy.params, num_candidates=len(cloud),
+                                      min_quality=-np.inf), policy.preprocess_params)
+    cands = exhaustive.candidates(cloud)
+    scores = np.full(len(cloud), -1.0, np.float32)
+    scores[np.asarray(cands.indices)] = cands.scores
+    return scores
+
+
+@dataclass
+class AnalyticResult:
+    """The analytic policy's picks, and its quality at every point as a classifier."""
+
+    picks: MethodAccumulator
+    pr_scores: np.ndarray
+    pr_labels: np.ndarray
+
+    def row(self) -> dict[str, float]:
+        row = self.picks.summary()
+        precision, recall, ap = mx.precision_recall_curve(self.pr_scores, self.pr_labels)
+        row["average_precision"] = ap
+        row["best_f1"] = mx.best_f1(precision, recall)
+        return row
+
+
+def analytic_baseline(source: SceneSource, max_scenes: int = 0) -> AnalyticResult:
     """The service's analytic policy (``AnalyticPolicy.candidates``) on each scene's
-    network input cloud, judged like the networks: its candidates ranked by score."""
+    network input cloud, judged like the networks: its candidates ranked by score for
+    the ranking metrics; its quality at every point, against the label's threshold, for
+    accuracy / precision / recall / F1 and the precision-recall curve."""
     from service.policies.analytic import AnalyticPolicy
 
     policy = AnalyticPolicy()
     threshold = positive_threshold(source)
     acc = MethodAccumulator()
+    pr_scores, pr_labels = [], []
     count = len(source) if max_scenes <= 0 else min(max_scenes, len(source))
     for i in range(count):
         scene = source[i]
         points = np.asarray(scene.points_base_m, dtype=np.float64)
         quality = np.asarray(scene.quality)
         labels = (quality >= threshold) & ~np.asarray(scene.collision, bool)
+        cloud = record_cloud(scene)
+        every = analytic_point_scores(policy, cloud)
+        pr_scores.append(every)
+        pr_labels.append(labels)
+        acc.counts = acc.counts + mx.ClassificationCounts.from_predictions(
+            every >= threshold, labels)
         if not labels.any():
             continue
-        cands = policy.candidates(record_cloud(scene))
+        cands = policy.candidates(cloud)
         if len(cands.indices) == 0:
             acc.add(pick_success_top1=0.0, **{f"pick_success_any_of_{FALLBACK_ATTEMPTS}": 0.0})
             continue
         ranked = mx.rank_by_score(np.asarray(cands.indices), np.asarray(cands.scores))
         _ranking_metrics(acc, points, ranked, quality, labels)
         acc.add(candidates=float(len(ranked)))
-    return acc.summary()
+    if not pr_scores:
+        return AnalyticResult(acc, np.zeros(0, np.float32), np.zeros(0, bool))
+    return AnalyticResult(acc, np.concatenate(pr_scores), np.concatenate(pr_labels))
 
 
 def network_rows(name: str, result: NetworkResult) -> dict[str, dict[str, float]]:
@@ -334,8 +378,11 @@ def evaluate_checkpoints(checkpoints: Sequence[str | Path], data_root: str | Non
         rows.update(own[path])
     rows.update(equal_unique_rows(results))
     has_depth = source is not None and len(source) > 0 and hasattr(source[0], "depth_mm")
-    if analytic and has_depth:
-        rows["analytic"] = analytic_baseline(source, max_scenes)
+    analytic_result = None
+    if analytic and has_depth and source is not None:
+        analytic_result = analytic_baseline(source, max_scenes)
+    if analytic_result is not None:
+        rows["analytic"] = analytic_result.row()
     # Each model's rows, with the analytic policy's on the same scenes, beside its
     # checkpoint (where the export finds them for the manifest and model card).
     for path, model_rows in own.items():
@@ -349,6 +396,9 @@ def evaluate_checkpoints(checkpoints: Sequence[str | Path], data_root: str | Non
     (out_dir / "evaluation.json").write_text(json.dumps(report, indent=2) + "\n")
     curves = {name: mx.precision_recall_curve(r.pr_scores, r.pr_labels)[:2]
               for name, r in results.items()}
+    if analytic_result is not None and analytic_result.pr_labels.any():
+        curves["analytic"] = mx.precision_recall_curve(analytic_result.pr_scores,
+                                                       analytic_result.pr_labels)[:2]
     plot_precision_recall(curves, out_dir / "precision_recall.png")
     plot_bars(rows, ("pick_success_top1", f"pick_success_any_of_{FALLBACK_ATTEMPTS}"),
               out_dir / "pick_success.png", "simulated pick success")

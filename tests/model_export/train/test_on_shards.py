@@ -3,6 +3,7 @@ analytic policy evaluated on the same scenes."""
 
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from model_export.evaluate import evaluate_checkpoints
@@ -36,3 +37,28 @@ def test_train_and_evaluate_on_data_engine_shards(tiny_dataset, tiny_run, tmp_pa
     assert 0.0 <= rows["analytic"]["pick_success_top1"] <= 1.0
     assert rows["analytic"]["scenes"] == rows["tiny/classifier"]["scenes"] > 0
     assert (Path(tmp_path) / "eval" / "report.md").is_file()
+    analytic = rows["analytic"]
+    assert 0.0 <= analytic["average_precision"] <= 1.0
+    assert 0.0 <= analytic["best_f1"] <= 1.0 and "f1" in analytic and "precision" in analytic
+
+
+def test_analytic_point_scores_agree_with_the_policy_on_its_candidates(tiny_dataset):
+    """Scoring every point gives each of the policy's own candidates the score the
+    policy gave it (contacts are scored independently), and -1 only where it scores
+    nothing."""
+    from model_export.dataset.loader import ShardDataset
+    from model_export.evaluate import analytic_point_scores, record_cloud
+    from service.policies.analytic import AnalyticPolicy
+
+    source = ShardDataset(tiny_dataset, "train")
+    policy = AnalyticPolicy()
+    checked = 0
+    for i in range(len(source)):
+        cloud = record_cloud(source[i])
+        every = analytic_point_scores(policy, cloud)
+        cands = policy.candidates(cloud)
+        assert every.shape == (len(cloud),)
+        assert np.allclose(every[cands.indices], cands.scores, atol=1e-5)
+        assert set(np.flatnonzero(every > 0)) >= set(cands.indices.tolist())
+        checked += len(cands.indices)
+    assert checked > 0
