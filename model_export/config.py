@@ -148,6 +148,10 @@ class LossConfig(_Strict):
     simplification_weight: float = Field(default=1.0, ge=0.0)
     projection_weight: float = Field(default=0.1, ge=0.0)
     single_point_weight: float = Field(default=1.0, ge=0.0)
+    #: Weight of the auxiliary centre-of-mass term: a training-only head regresses each
+    #: object point's offset to its object's centre of mass, which the wrench part of the
+    #: label depends on (0 = off, no head; the exported graph never has it).
+    com_offset_weight: float = Field(default=0.0, ge=0.0)
 
 
 class OptimConfig(_Strict):

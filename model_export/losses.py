@@ -16,7 +16,7 @@ from torch.nn import functional
 
 from model_export.config import LossConfig, TrainConfig
 from model_export.nets.classifier import positive_probability
-from model_export.nets.grasp_net import TrainOutputs, apply_sampling
+from model_export.nets.grasp_net import COM_OFFSET_UNIT_M, TrainOutputs, apply_sampling
 from model_export.nets.pointnet2 import square_distance
 
 #: Stand-in for "no such point" in masked minima, m^2 (far beyond any scene).
@@ -161,8 +161,20 @@ def single_point_loss(logits: Tensor, labels: Tensor) -> Tensor:
     return functional.binary_cross_entropy_with_logits(logits, labels.to(logits.dtype))
 
 
+def com_offset_loss(predicted: Tensor, target_m: Tensor, mask: Tensor) -> Tensor:
+    """Smooth-L1 between the centre-of-mass head's offsets (B, N, 3, in units of
+    ``COM_OFFSET_UNIT_M``) and the true ones (B, N, 3, metres), over the points where
+    ``mask`` (B, N) is set; 0 where none is."""
+    if not bool(mask.any()):
+        return predicted.sum() * 0.0
+    target = target_m / COM_OFFSET_UNIT_M
+    per_point = functional.smooth_l1_loss(predicted, target, reduction="none", beta=0.1)
+    return per_point.sum(-1)[mask].mean()
+
+
 def total_loss(outputs: TrainOutputs, quality: Tensor, labels: Tensor, cfg: TrainConfig,
-               candidate_labels: Tensor | None = None) -> tuple[Tensor, dict[str, float]]:
+               candidate_labels: Tensor | None = None, com_offset: Tensor | None = None,
+               com_mask: Tensor | None = None) -> tuple[Tensor, dict[str, float]]:
     """Weighted sum of every term that applies to this run.
 
     Args:
@@ -171,6 +183,8 @@ def total_loss(outputs: TrainOutputs, quality: Tensor, labels: Tensor, cfg: Trai
         labels: (B, N) bool, quality >= the dataset's threshold.
         cfg: the run's config (which sampler, the weights).
         candidate_labels: (B, C) bool labels of the single-point candidates, or None.
+        com_offset, com_mask: (B, N, 3) metres and (B, N) bool, each point's offset to its
+            object's centre of mass and where it is known (``SceneBatch``), or None.
 
     Returns:
         the loss and a dict of each term's value for logging.
@@ -215,6 +229,12 @@ def total_loss(outputs: TrainOutputs, quality: Tensor, labels: Tensor, cfg: Trai
     if outputs.single_point_logits is not None and candidate_labels is not None:
         terms["single_point"] = single_point_loss(outputs.single_point_logits, candidate_labels)
         loss = loss + w.single_point_weight * terms["single_point"]
+    if outputs.com_offset is not None:
+        if com_offset is None or com_mask is None:
+            raise ValueError("loss.com_offset_weight is set but the scenes record no centres "
+                             "of mass (meta['com_base_m'])")
+        terms["com_offset"] = com_offset_loss(outputs.com_offset, com_offset, com_mask)
+        loss = loss + w.com_offset_weight * terms["com_offset"]
     logged = {name: float(value.detach()) for name, value in terms.items()}
     logged["loss"] = float(loss.detach())
     return loss, logged

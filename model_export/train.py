@@ -303,7 +303,7 @@ def train(cfg: TrainConfig, resume: str | Path | None = None,
                                generator=gen) * gamma
         outputs = model(batch.points, batch.normals, noise, batch.candidates)
         loss, terms = total_loss(outputs, batch.quality, batch.labels, cfg,
-                                 batch.candidate_labels)
+                                 batch.candidate_labels, batch.com_offset, batch.com_mask)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(module.parameters(), cfg.optim.grad_clip_norm)

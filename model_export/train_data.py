@@ -62,6 +62,11 @@ class SceneBatch(NamedTuple):
     labels: Tensor  # (B, N) bool, quality >= threshold and no collision
     candidates: Tensor | None  # (B, C) int64, single-point scorer candidates
     candidate_labels: Tensor | None  # (B, C) bool
+    #: Offset of each point to its object's centre of mass (B, N, 3), and where that is
+    #: known (B, N) bool (object points of scenes that record their objects' centres);
+    #: None when no scene of the batch does.
+    com_offset: Tensor | None = None
+    com_mask: Tensor | None = None
 
 
 def rotation_z(angle_rad: float) -> np.ndarray:
@@ -83,23 +88,57 @@ def draw_candidates(labels: np.ndarray, count: int, rng: np.random.Generator) ->
     return np.concatenate(picks).astype(np.int64)
 
 
+def centres_of_mass(scene: SceneLike) -> np.ndarray | None:
+    """Each object instance's centre of mass (K, 3), base frame, as the scene records
+    it (``meta["com_base_m"]``), or None."""
+    coms = getattr(scene, "com_base_m", None)
+    if coms is None:
+        coms = (getattr(scene, "meta", None) or {}).get("com_base_m")
+    if coms is None:
+        return None
+    coms = np.asarray(coms, dtype=np.float32).reshape(-1, 3)
+    return coms if len(coms) else None
+
+
+def point_com_targets(points: np.ndarray, instance_ids: np.ndarray,
+                      coms: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+    """(N, 3) offset from each point to its instance's centre of mass, and (N,) bool
+    where it is defined (object points whose instance has a recorded centre)."""
+    ids = np.asarray(instance_ids, dtype=np.int64)
+    offset = np.zeros((len(ids), 3), np.float32)
+    if coms is None:
+        return offset, np.zeros(len(ids), bool)
+    mask = (ids >= 0) & (ids < len(coms))
+    offset[mask] = coms[ids[mask]] - points[mask]
+    return offset, mask
+
+
 def collate(scenes: Sequence[SceneLike], threshold: float, rng: np.random.Generator | None = None,
             data: DataConfig | None = None, num_candidates: int = 0) -> SceneBatch:
     """Stack scenes into a ``SceneBatch``; with ``rng`` and ``data``, augment (rotation
     about base z, which keeps gravity and so the labels; optional jitter) and draw
-    ``num_candidates`` single-point candidates per scene."""
+    ``num_candidates`` single-point candidates per scene. Centres of mass move with the
+    points, so the offsets stay those of the augmented cloud."""
     points, normals, quality, labels, cands = [], [], [], [], []
+    offsets, offset_masks, any_com = [], [], False
     for scene in scenes:
         p = np.asarray(scene.points_base_m, dtype=np.float32)
         n = np.asarray(scene.normals_base, dtype=np.float32)
+        coms = centres_of_mass(scene)
+        any_com |= coms is not None
         if rng is not None and data is not None:
             if data.augment_rotate_z:
                 rot = rotation_z(float(rng.uniform(0.0, 2.0 * np.pi)))
                 centre = p.mean(axis=0, keepdims=True)
                 p = (p - centre) @ rot.T + centre
                 n = n @ rot.T
+                if coms is not None:
+                    coms = (coms - centre) @ rot.T + centre
             if data.augment_jitter_m > 0:
                 p = p + rng.normal(0.0, data.augment_jitter_m, p.shape).astype(np.float32)
+        offset, offset_mask = point_com_targets(p, scene.instance_ids, coms)
+        offsets.append(offset)
+        offset_masks.append(offset_mask)
         q = np.asarray(scene.quality, dtype=np.float32)
         lab = (q >= threshold) & ~np.asarray(scene.collision, dtype=bool)
         points.append(p)
@@ -113,8 +152,13 @@ def collate(scenes: Sequence[SceneLike], threshold: float, rng: np.random.Genera
     if cands:
         candidates = torch.from_numpy(np.stack(cands))
         candidate_labels = torch.gather(labels_t, 1, candidates)
+    com_offset = com_mask = None
+    if any_com:
+        com_offset = torch.from_numpy(np.stack(offsets))
+        com_mask = torch.from_numpy(np.stack(offset_masks))
     return SceneBatch(torch.from_numpy(np.stack(points)), torch.from_numpy(np.stack(normals)),
-                      torch.from_numpy(np.stack(quality)), labels_t, candidates, candidate_labels)
+                      torch.from_numpy(np.stack(quality)), labels_t, candidates, candidate_labels,
+                      com_offset, com_mask)
 
 
 def stream_indices(step: int, rank: int, world_size: int, batch_size: int, num_items: int,
@@ -228,7 +272,9 @@ def procedural_box_scene(num_points: int, seed: int, index: int) -> ProceduralSc
         collision=np.zeros(num_points, dtype=bool),
         instance_ids=np.concatenate(inst).astype(np.int16)[order],
         scene_id=f"procedural-{seed}-{index}",
-        meta={"box_size_m": [float(sx), float(sy), float(sz)]},
+        meta={"box_size_m": [float(sx), float(sy), float(sz)],
+              # A solid box of uniform density: its centre, half-way up.
+              "com_base_m": [[float(centre_xy[0]), float(centre_xy[1]), float(sz / 2)]]},
     )
 
 
@@ -265,6 +311,7 @@ class SlimScene:
     collision: np.ndarray
     instance_ids: np.ndarray
     scene_id: str
+    com_base_m: np.ndarray | None = None
 
 
 class CachedPoints:
@@ -288,7 +335,8 @@ class CachedPoints:
         scene = self.source[i]
         slim = SlimScene(np.asarray(scene.points_base_m), np.asarray(scene.normals_base),
                          np.asarray(scene.quality), np.asarray(scene.collision),
-                         np.asarray(scene.instance_ids), scene.scene_id)
+                         np.asarray(scene.instance_ids), scene.scene_id,
+                         centres_of_mass(scene))
         if len(self._cache) < self.capacity:
             self._cache[i] = slim
         return slim

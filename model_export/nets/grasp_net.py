@@ -20,7 +20,7 @@ from torch import Tensor, nn
 
 from model_export.config import SamplerKind, TrainConfig
 from model_export.nets.classifier import PointClassifier, positive_probability
-from model_export.nets.pointnet2 import PointNet2Backbone, centre_cloud, top_k
+from model_export.nets.pointnet2 import PointNet2Backbone, SharedMLP, centre_cloud, top_k
 from model_export.nets.samplers import ChamferSampler, SelectionSampler, soft_gather
 from model_export.nets.single_point import SinglePointScorer
 
@@ -75,6 +75,9 @@ class TrainOutputs(NamedTuple):
     generated_xyz: Tensor | None  # (B, M, 3) Chamfer sampler's raw points
     projection_t2: Tensor | None  # () Chamfer sampler's t^2
     single_point_logits: Tensor | None  # (B, C)
+    #: Predicted offset of each point to its object's centre of mass, in units of
+    #: ``COM_OFFSET_UNIT_M`` (B, N, 3); None without the auxiliary head.
+    com_offset: Tensor | None = None
 
 
 def apply_sampling(values: Tensor, weights: Tensor, index: Tensor | None) -> Tensor:
@@ -82,6 +85,27 @@ def apply_sampling(values: Tensor, weights: Tensor, index: Tensor | None) -> Ten
     if index is None:
         return torch.bmm(weights, values)
     return soft_gather(values, weights, index)
+
+
+#: Width of the hidden layer of the centre-of-mass head.
+COM_HEAD_WIDTH = 64
+#: The centre-of-mass head predicts offsets in this unit (metres), so its outputs are O(1).
+COM_OFFSET_UNIT_M = 0.1
+
+
+class CentreOfMassHead(nn.Module):
+    """Training-only auxiliary head: per-point features (B, N, C) -> the offset (B, N, 3)
+    from the point to its object's centre of mass, in units of ``COM_OFFSET_UNIT_M``.
+    The wrench part of a label depends on where that centre lies; asking the shared
+    features to say so is a denser signal than the labels alone."""
+
+    def __init__(self, in_channels: int) -> None:
+        super().__init__()
+        self.hidden = SharedMLP(in_channels, [COM_HEAD_WIDTH])
+        self.out = nn.Linear(COM_HEAD_WIDTH, 3)
+
+    def forward(self, features: Tensor) -> Tensor:
+        return self.out(self.hidden(features))
 
 
 class GraspTrainModule(nn.Module):
@@ -93,6 +117,8 @@ class GraspTrainModule(nn.Module):
         self.net = GraspNet.from_config(cfg)
         self.single_point = (SinglePointScorer(cfg.single_point) if cfg.single_point.enabled
                              else None)
+        self.com_head = (CentreOfMassHead(self.net.backbone.out_channels)
+                         if cfg.loss.com_offset_weight > 0 else None)
         #: Parts of ``net`` kept fixed (``TrainConfig.freeze``).
         self.frozen: tuple[str, ...] = tuple(cfg.freeze)
         for part in self.frozen:
@@ -127,5 +153,6 @@ class GraspTrainModule(nn.Module):
         single = None
         if self.single_point is not None and candidates is not None:
             single = self.single_point(points, normals, candidates)
+        com = self.com_head(features) if self.com_head is not None else None
         return TrainOutputs(xyz, logits, weights, index, sample_xyz, sample_logits, generated,
-                            t2, single)
+                            t2, single, com)

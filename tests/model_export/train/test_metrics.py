@@ -9,6 +9,7 @@ import torch
 from model_export import metrics as mx
 from model_export.losses import (
     best_point_mask,
+    com_offset_loss,
     quality_loss,
     robust_sq,
     sample_spread_loss,
@@ -131,6 +132,21 @@ def test_sample_spread_penalises_samples_crowded_on_one_grasp_point():
     assert float(sample_spread_loss(spread, xyz, positives, s)) == pytest.approx(0.0, abs=1e-6)
     none = torch.zeros_like(positives)
     assert float(sample_spread_loss(crowded, xyz, none, s)) == 0.0
+
+
+def test_com_offset_loss_by_hand_and_only_where_the_centre_is_known():
+    predicted = torch.tensor([[[0.5, 0.0, 0.0], [9.0, 9.0, 9.0], [0.0, 0.0, 0.02]]])
+    target_m = torch.tensor([[[0.05, 0.0, 0.0], [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]]])
+    mask = torch.tensor([[True, False, True]])
+    # In units of 0.1 m: point 0 exact; point 2 off by 0.02 < beta = 0.1, so
+    # 0.5 * 0.02^2 / 0.1; point 1 is masked out.
+    want = (0.0 + 0.5 * 0.02**2 / 0.1) / 2
+    assert float(com_offset_loss(predicted, target_m, mask)) == pytest.approx(want, rel=1e-4)
+    # Linear beyond beta: 1 unit off gives 1 - beta / 2.
+    far = torch.tensor([[[1.5, 0.0, 0.0]]])
+    assert float(com_offset_loss(far, target_m[:, :1], mask[:, :1])) == pytest.approx(0.95)
+    none = torch.zeros_like(mask)
+    assert float(com_offset_loss(predicted, target_m, none)) == 0.0
 
 
 def test_top_m_loss_falls_when_the_best_point_is_ranked_first():

@@ -113,6 +113,40 @@ def test_sampler_trains_on_a_frozen_backbone_and_classifier(tiny_run):
     assert sampler and any(not torch.equal(after[k], midway[k]) for k in sampler)
 
 
+def test_centre_of_mass_head_learns_and_stays_out_of_the_exported_net(tiny_run):
+    cfg = tiny_run("com", steps=40, log_every=1, eval_every=100, checkpoint_every=40,
+                   **{"loss.com_offset_weight": 1.0, "data.procedural_train_scenes": 4,
+                      "data.augment_rotate_z": False, "optim.min_lr_ratio": 1.0})
+    train(cfg)
+    terms = [r["com_offset"] for r in _log(cfg.output_dir)]
+    assert len(terms) == 40 and np.mean(terms[-8:]) < 0.7 * np.mean(terms[:8])
+    state = torch.load(Path(cfg.output_dir) / "last.pt", weights_only=False)["model"]
+    assert any(k.startswith("com_head.") for k in state)
+    assert not any(k.startswith("net.") and "com" in k for k in state)
+
+
+def test_centre_of_mass_term_needs_scenes_that_record_their_centres(tiny_cfg_module):
+    from model_export.losses import total_loss
+    from model_export.train_data import collate, procedural_box_scene
+
+    cfg, module = tiny_cfg_module
+    batch = collate([procedural_box_scene(cfg.backbone.num_points, 0, 0)], 0.5)
+    outputs = module(batch.points, batch.normals)
+    loss, terms = total_loss(outputs, batch.quality, batch.labels, cfg, None,
+                             batch.com_offset, batch.com_mask)
+    assert "com_offset" in terms and torch.isfinite(loss)
+    with pytest.raises(ValueError, match="centres of mass"):
+        total_loss(outputs, batch.quality, batch.labels, cfg)
+
+
+@pytest.fixture
+def tiny_cfg_module(tiny_run):
+    from model_export.nets.grasp_net import GraspTrainModule
+
+    cfg = tiny_run("m", sampler="none", **{"loss.com_offset_weight": 1.0})
+    return cfg, GraspTrainModule(cfg).train()
+
+
 def test_an_unknown_best_metric_fails_at_the_first_validation(tiny_run):
     cfg = tiny_run("typo", steps=2, eval_every=2, best_metric="classifier_avg_precision")
     with pytest.raises(ValueError, match="classifier_average_precision"):

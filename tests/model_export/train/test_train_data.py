@@ -8,6 +8,7 @@ from model_export.train_data import (
     CachedPoints,
     ConcatScenes,
     ProceduralScenes,
+    centres_of_mass,
     collate,
     draw_candidates,
     procedural_box_scene,
@@ -40,6 +41,28 @@ def test_collate_rotation_moves_points_and_normals_together_and_keeps_labels():
     d_plain = np.linalg.norm(plain.points[0, 0] - plain.points[0, 1])
     d_rot = np.linalg.norm(rotated.points[0, 0] - rotated.points[0, 1])
     assert d_plain == pytest.approx(d_rot, abs=1e-6)
+
+
+def test_collate_centre_of_mass_offsets_follow_the_augmented_points():
+    scene = procedural_box_scene(128, seed=1, index=2)
+    com = centres_of_mass(scene)
+    assert com is not None and com.shape == (1, 3)
+    for rng, data in ((None, None), (np.random.default_rng(3), DataConfig(augment_rotate_z=True))):
+        batch = collate([scene], 0.5, rng, data)
+        assert batch.com_offset is not None and batch.com_mask is not None
+        mask = batch.com_mask[0].numpy()
+        np.testing.assert_array_equal(mask, scene.instance_ids >= 0)
+        assert np.all(batch.com_offset[0].numpy()[~mask] == 0.0)
+        # Every box point plus its offset lands on one point: the box's (moved) centre,
+        # which a rotation about z leaves at the box's half height.
+        ends = (batch.points[0] + batch.com_offset[0]).numpy()[mask]
+        np.testing.assert_allclose(ends, np.broadcast_to(ends[0], ends.shape), atol=1e-5)
+        assert ends[0, 2] == pytest.approx(scene.meta["box_size_m"][2] / 2, abs=1e-6)
+    # A scene that records no centres gives no target.
+    bare = CachedPoints(ProceduralScenes(1, 64, seed=0), 0)[0]
+    bare.com_base_m = None
+    bare_batch = collate([bare], 0.5)
+    assert bare_batch.com_offset is None and bare_batch.com_mask is None
 
 
 @settings(max_examples=25, deadline=None)
