@@ -106,7 +106,7 @@ def _sample_metrics(acc: MethodAccumulator, points: np.ndarray, samples: np.ndar
 
 @dataclass
 class NetworkResult:
-    """Everything evaluated for one checkpoint."""
+    """Everything evaluated for one checkpoint (or one kind of scene of it)."""
 
     classifier: MethodAccumulator
     sampler: MethodAccumulator | None
@@ -120,78 +120,129 @@ class NetworkResult:
     sampler_scenes: list[tuple[np.ndarray, np.ndarray, np.ndarray]]
     #: Row suffix of ``sampler_alternate``: "sampler-unique" or "sampler-argmax".
     alternate_name: str = ""
+    #: The same figures over the scenes of each kind (the data engine's ``meta["kind"]``:
+    #: "single" object or "clutter"); empty where the scenes record no kind.
+    by_kind: dict[str, NetworkResult] = field(default_factory=dict)
+
+
+def scene_kind(scene: Any) -> str | None:
+    """The kind of scene the data engine made ("single", "clutter"), or None."""
+    kind = (getattr(scene, "meta", None) or {}).get("kind")
+    return str(kind) if kind is not None else None
+
+
+@dataclass
+class _Accumulators:
+    """The accumulators of one ``NetworkResult``, filled scene by scene."""
+
+    has_sampler: bool
+    has_alternate: bool
+    has_single: bool
+    classifier: MethodAccumulator = field(default_factory=MethodAccumulator)
+    sampler: MethodAccumulator = field(default_factory=MethodAccumulator)
+    alternate: MethodAccumulator = field(default_factory=MethodAccumulator)
+    single: MethodAccumulator = field(default_factory=MethodAccumulator)
+    pr_scores: list[np.ndarray] = field(default_factory=list)
+    pr_labels: list[np.ndarray] = field(default_factory=list)
+    sampler_scenes: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = field(
+        default_factory=list)
+
+    def result(self, alternate_name: str) -> NetworkResult:
+        return NetworkResult(
+            self.classifier, self.sampler if self.has_sampler else None,
+            self.single if self.has_single else None,
+            self.alternate if self.has_alternate else None,
+            np.concatenate(self.pr_scores) if self.pr_scores else np.zeros(0, np.float32),
+            np.concatenate(self.pr_labels) if self.pr_labels else np.zeros(0, bool),
+            self.sampler_scenes, alternate_name)
+
+
+def _add_scene(acc: _Accumulators, m: int, decision: float, points: np.ndarray,
+               quality: np.ndarray, labels: np.ndarray, s: np.ndarray,
+               picks: np.ndarray | None, pick_scores: np.ndarray | None,
+               alternate_picks: np.ndarray | None,
+               single: tuple[np.ndarray, np.ndarray] | None) -> None:
+    """One scene's figures into ``acc``: scores ``s`` (N,), the sampler's picks and their
+    scores, the other decoding's picks, and the single-point (logits, truth)."""
+    acc.pr_scores.append(s)
+    acc.pr_labels.append(labels)
+    acc.classifier.counts = acc.classifier.counts + mx.ClassificationCounts.from_predictions(
+        s >= decision, labels)
+    ranked = np.argsort(-s, kind="stable")
+    _ranking_metrics(acc.classifier, points, ranked, quality, labels)
+    _sample_metrics(acc.classifier, points, ranked[:m], s[ranked[:m]], quality, labels)
+    if picks is not None and pick_scores is not None:
+        acc.sampler.counts = acc.sampler.counts + mx.ClassificationCounts.from_predictions(
+            pick_scores >= decision, labels[picks])
+        _ranking_metrics(acc.sampler, points, mx.rank_by_score(picks, pick_scores), quality,
+                         labels)
+        _sample_metrics(acc.sampler, points, picks, pick_scores, quality, labels)
+        acc.sampler_scenes.append((points, picks, labels))
+    if alternate_picks is not None:
+        alt = alternate_picks
+        acc.alternate.counts = acc.alternate.counts + mx.ClassificationCounts.from_predictions(
+            s[alt] >= decision, labels[alt])
+        _ranking_metrics(acc.alternate, points, mx.rank_by_score(alt, s[alt]), quality, labels)
+        _sample_metrics(acc.alternate, points, alt, s[alt], quality, labels)
+    if single is not None:
+        logits, truth = single
+        acc.single.counts = acc.single.counts + mx.ClassificationCounts.from_predictions(
+            logits >= 0.0, truth)
+        acc.single.add(candidates=float(len(logits)))
 
 
 @torch.no_grad()
 def evaluate_network(module: GraspTrainModule, cfg: TrainConfig, source: SceneSource,
                      max_scenes: int = 0) -> NetworkResult:
-    """Run the exported graph (``module.net``) and the single-point scorer over scenes."""
+    """Run the exported graph (``module.net``) and the single-point scorer over scenes;
+    the figures over all scenes, and over each kind of scene in ``by_kind``."""
     module.eval()
     threshold = positive_threshold(source)
     decision = cfg.classifier.decision_threshold
     count = len(source) if max_scenes <= 0 else min(max_scenes, len(source))
-    classifier, sampler_acc = MethodAccumulator(), MethodAccumulator()
-    single = MethodAccumulator() if module.single_point is not None else None
-    pr_scores, pr_labels, sampler_scenes = [], [], []
     sampler = module.net.sampler
     # A selection sampler is also scored with the other decoding of its matrix.
-    greedy = MethodAccumulator() if isinstance(sampler, SelectionSampler) else None
+    has_alternate = isinstance(sampler, SelectionSampler)
     alternate = ("sampler-argmax" if isinstance(sampler, SelectionSampler)
                  and sampler.unique_at_inference else "sampler-unique")
+    shape = {"has_sampler": sampler is not None, "has_alternate": has_alternate,
+             "has_single": module.single_point is not None}
+    everything = _Accumulators(**shape)
+    kinds: dict[str, _Accumulators] = {}
     rng = np.random.default_rng(SINGLE_POINT_EVAL_SEED)
     for start in range(0, count, EVAL_BATCH):
         scenes = [source[i] for i in range(start, min(start + EVAL_BATCH, count))]
         batch = collate(scenes, threshold)
         scores, samples, sample_scores = (t.numpy() for t in module.net(batch.points,
                                                                         batch.normals))
-        greedy_picks = None
-        if greedy is not None:
-            assert isinstance(sampler, SelectionSampler)
+        alternate_picks = None
+        if isinstance(sampler, SelectionSampler):
             features = module.net.backbone(batch.points, batch.normals)
             logits = sampler.logits(features)
-            greedy_picks = (logits.argmax(dim=-1) if sampler.unique_at_inference
-                            else unique_argmax(logits)).numpy()
-        for b in range(len(scenes)):
-            points = batch.points[b].numpy()
-            quality = batch.quality[b].numpy()
-            labels = batch.labels[b].numpy()
-            s = scores[b]
-            pr_scores.append(s)
-            pr_labels.append(labels)
-            classifier.counts = classifier.counts + mx.ClassificationCounts.from_predictions(
-                s >= decision, labels)
-            ranked = np.argsort(-s, kind="stable")
-            _ranking_metrics(classifier, points, ranked, quality, labels)
-            m = cfg.num_samples
-            _sample_metrics(classifier, points, ranked[:m], s[ranked[:m]], quality, labels)
-            if module.net.sampler is not None:
-                picks, pick_scores = samples[b], sample_scores[b]
-                sampler_acc.counts = sampler_acc.counts + mx.ClassificationCounts.from_predictions(
-                    pick_scores >= decision, labels[picks])
-                _ranking_metrics(sampler_acc, points, mx.rank_by_score(picks, pick_scores),
-                                 quality, labels)
-                _sample_metrics(sampler_acc, points, picks, pick_scores, quality, labels)
-                sampler_scenes.append((points, picks, labels))
-            if greedy is not None and greedy_picks is not None:
-                picks = greedy_picks[b]
-                greedy.counts = greedy.counts + mx.ClassificationCounts.from_predictions(
-                    s[picks] >= decision, labels[picks])
-                _ranking_metrics(greedy, points, mx.rank_by_score(picks, s[picks]), quality,
-                                 labels)
-                _sample_metrics(greedy, points, picks, s[picks], quality, labels)
-        if single is not None:
+            alternate_picks = (logits.argmax(dim=-1) if sampler.unique_at_inference
+                               else unique_argmax(logits)).numpy()
+        single_logits = single_truth = None
+        if module.single_point is not None:
             cands = np.stack([draw_candidates(lab.numpy(), cfg.single_point.candidates_per_scene,
                                               rng) for lab in batch.labels])
-            cands_t = torch.from_numpy(cands)
-            logits = module.single_point(batch.points, batch.normals, cands_t).numpy()
-            truth = np.take_along_axis(batch.labels.numpy(), cands, axis=1)
-            single.counts = single.counts + mx.ClassificationCounts.from_predictions(
-                logits >= 0.0, truth)
-            for _ in range(len(scenes)):
-                single.add(candidates=float(cands.shape[1]))
-    return NetworkResult(classifier, sampler_acc if module.net.sampler is not None else None,
-                         single, greedy, np.concatenate(pr_scores), np.concatenate(pr_labels),
-                         sampler_scenes, alternate)
+            single_logits = module.single_point(batch.points, batch.normals,
+                                                torch.from_numpy(cands)).numpy()
+            single_truth = np.take_along_axis(batch.labels.numpy(), cands, axis=1)
+        for b, scene in enumerate(scenes):
+            args = (cfg.num_samples, decision, batch.points[b].numpy(),
+                    batch.quality[b].numpy(), batch.labels[b].numpy(), scores[b],
+                    samples[b] if sampler is not None else None,
+                    sample_scores[b] if sampler is not None else None,
+                    alternate_picks[b] if alternate_picks is not None else None,
+                    (single_logits[b], single_truth[b]) if single_logits is not None
+                    and single_truth is not None else None)
+            _add_scene(everything, *args)
+            kind = scene_kind(scene)
+            if kind is not None:
+                _add_scene(kinds.setdefault(kind, _Accumulators(**shape)), *args)
+    result = everything.result(alternate)
+    result.by_kind = {kind: acc.result(alternate) for kind, acc in sorted(kinds.items())}
+    return result
 
 
 def equal_unique_rows(results: dict[str, NetworkResult]) -> dict[str, dict[str, float]]:
@@ -264,16 +315,41 @@ def analytic_point_scores(policy: Any, cloud: Any) -> np.ndarray:
 class AnalyticResult:
     """The analytic policy's picks, and its quality at every point as a classifier."""
 
-    picks: MethodAccumulator
-    pr_scores: np.ndarray
-    pr_labels: np.ndarray
+    picks: MethodAccumulator = field(default_factory=MethodAccumulator)
+    pr_scores: list[np.ndarray] = field(default_factory=list)
+    pr_labels: list[np.ndarray] = field(default_factory=list)
+    #: The same over the scenes of each kind (see ``NetworkResult.by_kind``).
+    by_kind: dict[str, AnalyticResult] = field(default_factory=dict)
+
+    def curve_inputs(self) -> tuple[np.ndarray, np.ndarray]:
+        if not self.pr_scores:
+            return np.zeros(0, np.float32), np.zeros(0, bool)
+        return np.concatenate(self.pr_scores), np.concatenate(self.pr_labels)
 
     def row(self) -> dict[str, float]:
         row = self.picks.summary()
-        precision, recall, ap = mx.precision_recall_curve(self.pr_scores, self.pr_labels)
+        precision, recall, ap = mx.precision_recall_curve(*self.curve_inputs())
         row["average_precision"] = ap
         row["best_f1"] = mx.best_f1(precision, recall)
         return row
+
+    def add_scene(self, threshold: float, every: np.ndarray, labels: np.ndarray,
+                  ranking: tuple[np.ndarray, np.ndarray, np.ndarray] | None) -> None:
+        """One scene: the quality at every point (N,), the labels, and (points, ranked
+        candidates, label quality) when the scene has a positive."""
+        self.pr_scores.append(every)
+        self.pr_labels.append(labels)
+        self.picks.counts = self.picks.counts + mx.ClassificationCounts.from_predictions(
+            every >= threshold, labels)
+        if ranking is None:
+            return
+        points, ranked, quality = ranking
+        if len(ranked) == 0:
+            self.picks.add(pick_success_top1=0.0,
+                           **{f"pick_success_any_of_{FALLBACK_ATTEMPTS}": 0.0})
+            return
+        _ranking_metrics(self.picks, points, ranked, quality, labels)
+        self.picks.add(candidates=float(len(ranked)))
 
 
 def analytic_baseline(source: SceneSource, max_scenes: int = 0) -> AnalyticResult:
@@ -285,8 +361,7 @@ def analytic_baseline(source: SceneSource, max_scenes: int = 0) -> AnalyticResul
 
     policy = AnalyticPolicy()
     threshold = positive_threshold(source)
-    acc = MethodAccumulator()
-    pr_scores, pr_labels = [], []
+    result = AnalyticResult()
     count = len(source) if max_scenes <= 0 else min(max_scenes, len(source))
     for i in range(count):
         scene = source[i]
@@ -295,22 +370,18 @@ def analytic_baseline(source: SceneSource, max_scenes: int = 0) -> AnalyticResul
         labels = (quality >= threshold) & ~np.asarray(scene.collision, bool)
         cloud = record_cloud(scene)
         every = analytic_point_scores(policy, cloud)
-        pr_scores.append(every)
-        pr_labels.append(labels)
-        acc.counts = acc.counts + mx.ClassificationCounts.from_predictions(
-            every >= threshold, labels)
-        if not labels.any():
-            continue
-        cands = policy.candidates(cloud)
-        if len(cands.indices) == 0:
-            acc.add(pick_success_top1=0.0, **{f"pick_success_any_of_{FALLBACK_ATTEMPTS}": 0.0})
-            continue
-        ranked = mx.rank_by_score(np.asarray(cands.indices), np.asarray(cands.scores))
-        _ranking_metrics(acc, points, ranked, quality, labels)
-        acc.add(candidates=float(len(ranked)))
-    if not pr_scores:
-        return AnalyticResult(acc, np.zeros(0, np.float32), np.zeros(0, bool))
-    return AnalyticResult(acc, np.concatenate(pr_scores), np.concatenate(pr_labels))
+        ranking = None
+        if labels.any():
+            cands = policy.candidates(cloud)
+            ranked = mx.rank_by_score(np.asarray(cands.indices), np.asarray(cands.scores))
+            ranking = (points, ranked, quality)
+        result.add_scene(threshold, every, labels, ranking)
+        kind = scene_kind(scene)
+        if kind is not None:
+            result.by_kind.setdefault(kind, AnalyticResult()).add_scene(threshold, every,
+                                                                        labels, ranking)
+    result.by_kind = dict(sorted(result.by_kind.items()))
+    return result
 
 
 def network_rows(name: str, result: NetworkResult) -> dict[str, dict[str, float]]:
@@ -391,25 +462,45 @@ def evaluate_checkpoints(checkpoints: Sequence[str | Path], data_root: str | Non
         beside = Path(path).parent / "evaluation.json"
         beside.write_text(json.dumps({"split": split, "checkpoint": Path(path).name,
                                       "rows": model_rows}, indent=2, allow_nan=True) + "\n")
+    by_kind = rows_by_kind(results, analytic_result)
     report = {"split": split, "checkpoints": [str(Path(c).name) for c in checkpoints],
-              "models": models, "rows": rows}
+              "models": models, "rows": rows, "rows_by_kind": by_kind}
     (out_dir / "evaluation.json").write_text(json.dumps(report, indent=2) + "\n")
     curves = {name: mx.precision_recall_curve(r.pr_scores, r.pr_labels)[:2]
               for name, r in results.items()}
-    if analytic_result is not None and analytic_result.pr_labels.any():
-        curves["analytic"] = mx.precision_recall_curve(analytic_result.pr_scores,
-                                                       analytic_result.pr_labels)[:2]
+    if analytic_result is not None and analytic_result.curve_inputs()[1].any():
+        curves["analytic"] = mx.precision_recall_curve(*analytic_result.curve_inputs())[:2]
     plot_precision_recall(curves, out_dir / "precision_recall.png")
     plot_bars(rows, ("pick_success_top1", f"pick_success_any_of_{FALLBACK_ATTEMPTS}"),
               out_dir / "pick_success.png", "simulated pick success")
     md = [f"# Evaluation on split `{split}`", "",
           "Thesis metrics (METHOD.md §6); distances in metres.", "",
           *[f"- `{name}`: `{m['checkpoint']}` (step {m['step']})" for name, m in models.items()],
-          "", markdown_table(rows), "",
-          "![precision-recall](precision_recall.png)", "", "![pick success](pick_success.png)",
-          ""]
+          "", markdown_table(rows), ""]
+    for kind, kind_rows in by_kind.items():
+        md += [f"## Scenes of kind `{kind}`", "", markdown_table(kind_rows), ""]
+    md += ["![precision-recall](precision_recall.png)", "",
+           "![pick success](pick_success.png)", ""]
     (out_dir / "report.md").write_text("\n".join(md))
     return report
+
+
+def rows_by_kind(results: dict[str, NetworkResult], analytic: AnalyticResult | None
+                 ) -> dict[str, dict[str, dict[str, float]]]:
+    """Every model's rows (and the analytic policy's) over the scenes of each kind: the
+    thesis's figures are for single objects, the service's cells are mostly clutter."""
+    kinds = sorted({k for r in results.values() for k in r.by_kind}
+                   | set(analytic.by_kind if analytic is not None else ()))
+    out: dict[str, dict[str, dict[str, float]]] = {}
+    for kind in kinds:
+        rows: dict[str, dict[str, float]] = {}
+        for name, result in results.items():
+            if kind in result.by_kind:
+                rows.update(network_rows(name, result.by_kind[kind]))
+        if analytic is not None and kind in analytic.by_kind:
+            rows["analytic"] = analytic.by_kind[kind].row()
+        out[kind] = rows
+    return out
 
 
 def _unique_name(name: str, taken: dict[str, Any]) -> str:

@@ -37,6 +37,9 @@ def run(args: argparse.Namespace) -> int:
     report = evaluate_checkpoints(args.checkpoint, args.data, args.split, out,
                                   max_scenes=args.max_scenes, analytic=not args.no_analytic)
     print(markdown_table(report["rows"]))
+    for kind, rows in report["rows_by_kind"].items():
+        print(f"\nscenes of kind {kind}:")
+        print(markdown_table(rows))
     print(f"\nwrote {out / 'evaluation.json'} and {out / 'report.md'}")
     return 0
 

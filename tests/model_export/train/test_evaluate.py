@@ -3,9 +3,15 @@ from pathlib import Path
 
 import pytest
 
-from model_export.evaluate import evaluate_checkpoints
+from model_export.evaluate import (
+    evaluate_checkpoints,
+    evaluate_network,
+    load_module,
+    rows_by_kind,
+)
 from model_export.evaluate_cli import main as evaluate_main
 from model_export.train import train
+from model_export.train_data import open_source
 
 
 @pytest.fixture
@@ -53,3 +59,41 @@ def test_evaluate_cli_prints_the_table(two_checkpoints, tmp_path, capsys):
                           "--out", str(tmp_path / "cli")]) == 0
     printed = capsys.readouterr().out
     assert "| selection/classifier |" in printed and "report.md" in printed
+
+
+class _KindedScenes:
+    """Procedural scenes labelled alternately as the data engine's two kinds."""
+
+    def __init__(self, source):
+        self.source, self.card = source, source.card
+
+    def __len__(self):
+        return len(self.source)
+
+    def __getitem__(self, i):
+        scene = self.source[i]
+        scene.meta = {**scene.meta, "kind": "single" if i % 2 == 0 else "clutter"}
+        return scene
+
+
+def test_figures_by_scene_kind_partition_the_whole(two_checkpoints):
+    module, cfg, _ = load_module(two_checkpoints[0])
+    source = _KindedScenes(open_source(cfg, "test"))
+    result = evaluate_network(module, cfg, source)
+    assert set(result.by_kind) == {"single", "clutter"}
+    parts = result.by_kind.values()
+    total = result.classifier.counts
+    assert sum(p.classifier.counts.total for p in parts) == total.total
+    assert sum(p.classifier.counts.tp for p in parts) == total.tp
+    assert sum(len(p.pr_scores) for p in parts) == len(result.pr_scores) > 0
+    for key in ("pick_success_top1", "top1_distance_m"):
+        values = sorted(v for p in parts for v in p.classifier.per_scene[key])
+        assert values == sorted(result.classifier.per_scene[key])
+    assert sum(len(p.sampler_scenes) for p in parts) == len(result.sampler_scenes)
+    rows = rows_by_kind({"selection": result}, None)
+    assert set(rows) == {"clutter", "single"} and "selection/sampler" in rows["single"]
+
+
+def test_procedural_scenes_have_no_kind_rows(two_checkpoints, tmp_path):
+    report = evaluate_checkpoints(two_checkpoints[:1], None, "test", tmp_path / "e")
+    assert report["rows_by_kind"] == {}

@@ -40,6 +40,11 @@ def test_train_and_evaluate_on_data_engine_shards(tiny_dataset, tiny_run, tmp_pa
     analytic = rows["analytic"]
     assert 0.0 <= analytic["average_precision"] <= 1.0
     assert 0.0 <= analytic["best_f1"] <= 1.0 and "f1" in analytic and "precision" in analytic
+    # Every scene of this dataset is a single object: its kind's rows are the whole's.
+    single = report["rows_by_kind"]["single"]
+    assert set(report["rows_by_kind"]) == {"single"}
+    assert single["tiny/classifier"]["scenes"] == rows["tiny/classifier"]["scenes"]
+    assert single["analytic"]["pick_success_top1"] == rows["analytic"]["pick_success_top1"]
 
 
 def test_analytic_point_scores_agree_with_the_policy_on_its_candidates(tiny_dataset):
