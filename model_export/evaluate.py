@@ -28,6 +28,7 @@ import json
 import logging
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -62,6 +63,10 @@ class MethodAccumulator:
     def add(self, **values: float) -> None:
         for key, value in values.items():
             self.per_scene.setdefault(key, []).append(float(value))
+
+    def add_counts(self, predicted: np.ndarray, actual: np.ndarray) -> None:
+        """Add one scene's per-point predictions to the confusion counts."""
+        self.counts = self.counts + mx.ClassificationCounts.from_predictions(predicted, actual)
 
     def summary(self) -> dict[str, float]:
         out: dict[str, float] = {}
@@ -166,28 +171,24 @@ def _add_scene(acc: _Accumulators, m: int, decision: float, points: np.ndarray,
     scores, the other decoding's picks, and the single-point (logits, truth)."""
     acc.pr_scores.append(s)
     acc.pr_labels.append(labels)
-    acc.classifier.counts = acc.classifier.counts + mx.ClassificationCounts.from_predictions(
-        s >= decision, labels)
+    acc.classifier.add_counts(s >= decision, labels)
     ranked = np.argsort(-s, kind="stable")
     _ranking_metrics(acc.classifier, points, ranked, quality, labels)
     _sample_metrics(acc.classifier, points, ranked[:m], s[ranked[:m]], quality, labels)
     if picks is not None and pick_scores is not None:
-        acc.sampler.counts = acc.sampler.counts + mx.ClassificationCounts.from_predictions(
-            pick_scores >= decision, labels[picks])
+        acc.sampler.add_counts(pick_scores >= decision, labels[picks])
         _ranking_metrics(acc.sampler, points, mx.rank_by_score(picks, pick_scores), quality,
                          labels)
         _sample_metrics(acc.sampler, points, picks, pick_scores, quality, labels)
         acc.sampler_scenes.append((points, picks, labels))
     if alternate_picks is not None:
         alt = alternate_picks
-        acc.alternate.counts = acc.alternate.counts + mx.ClassificationCounts.from_predictions(
-            s[alt] >= decision, labels[alt])
+        acc.alternate.add_counts(s[alt] >= decision, labels[alt])
         _ranking_metrics(acc.alternate, points, mx.rank_by_score(alt, s[alt]), quality, labels)
         _sample_metrics(acc.alternate, points, alt, s[alt], quality, labels)
     if single is not None:
         logits, truth = single
-        acc.single.counts = acc.single.counts + mx.ClassificationCounts.from_predictions(
-            logits >= 0.0, truth)
+        acc.single.add_counts(logits >= 0.0, truth)
         acc.single.add(candidates=float(len(logits)))
 
 
@@ -205,9 +206,9 @@ def evaluate_network(module: GraspTrainModule, cfg: TrainConfig, source: SceneSo
     has_alternate = isinstance(sampler, SelectionSampler)
     alternate = ("sampler-argmax" if isinstance(sampler, SelectionSampler)
                  and sampler.unique_at_inference else "sampler-unique")
-    shape = {"has_sampler": sampler is not None, "has_alternate": has_alternate,
-             "has_single": module.single_point is not None}
-    everything = _Accumulators(**shape)
+    fresh = partial(_Accumulators, sampler is not None, has_alternate,
+                    module.single_point is not None)
+    everything = fresh()
     kinds: dict[str, _Accumulators] = {}
     rng = np.random.default_rng(SINGLE_POINT_EVAL_SEED)
     for start in range(0, count, EVAL_BATCH):
@@ -221,25 +222,24 @@ def evaluate_network(module: GraspTrainModule, cfg: TrainConfig, source: SceneSo
             logits = sampler.logits(features)
             alternate_picks = (logits.argmax(dim=-1) if sampler.unique_at_inference
                                else unique_argmax(logits)).numpy()
-        single_logits = single_truth = None
+        single = None
         if module.single_point is not None:
             cands = np.stack([draw_candidates(lab.numpy(), cfg.single_point.candidates_per_scene,
                                               rng) for lab in batch.labels])
-            single_logits = module.single_point(batch.points, batch.normals,
-                                                torch.from_numpy(cands)).numpy()
-            single_truth = np.take_along_axis(batch.labels.numpy(), cands, axis=1)
+            single = (module.single_point(batch.points, batch.normals,
+                                          torch.from_numpy(cands)).numpy(),
+                      np.take_along_axis(batch.labels.numpy(), cands, axis=1))
         for b, scene in enumerate(scenes):
             args = (cfg.num_samples, decision, batch.points[b].numpy(),
                     batch.quality[b].numpy(), batch.labels[b].numpy(), scores[b],
                     samples[b] if sampler is not None else None,
                     sample_scores[b] if sampler is not None else None,
                     alternate_picks[b] if alternate_picks is not None else None,
-                    (single_logits[b], single_truth[b]) if single_logits is not None
-                    and single_truth is not None else None)
+                    (single[0][b], single[1][b]) if single is not None else None)
             _add_scene(everything, *args)
             kind = scene_kind(scene)
             if kind is not None:
-                _add_scene(kinds.setdefault(kind, _Accumulators(**shape)), *args)
+                _add_scene(kinds.setdefault(kind, fresh()), *args)
     result = everything.result(alternate)
     result.by_kind = {kind: acc.result(alternate) for kind, acc in sorted(kinds.items())}
     return result
@@ -339,8 +339,7 @@ class AnalyticResult:
         candidates, label quality) when the scene has a positive."""
         self.pr_scores.append(every)
         self.pr_labels.append(labels)
-        self.picks.counts = self.picks.counts + mx.ClassificationCounts.from_predictions(
-            every >= threshold, labels)
+        self.picks.add_counts(every >= threshold, labels)
         if ranking is None:
             return
         points, ranked, quality = ranking
@@ -452,7 +451,6 @@ def evaluate_checkpoints(checkpoints: Sequence[str | Path], data_root: str | Non
     analytic_result = None
     if analytic and has_depth and source is not None:
         analytic_result = analytic_baseline(source, max_scenes)
-    if analytic_result is not None:
         rows["analytic"] = analytic_result.row()
     # Each model's rows, with the analytic policy's on the same scenes, beside its
     # checkpoint (where the export finds them for the manifest and model card).
