@@ -48,6 +48,20 @@ class UnsupportedMediaTypeError(GraspServiceError):
     status_code = 415
 
 
+class UnknownRequestError(GraspServiceError):
+    """No answer was recorded under the request id a call names (404)."""
+
+    code = "unknown_request"
+    status_code = 404
+
+
+class ConflictError(GraspServiceError):
+    """The call contradicts what is already recorded (409)."""
+
+    code = "conflict"
+    status_code = 409
+
+
 class ServiceUnavailableError(GraspServiceError):
     """No model can answer yet, or the server is saturated (503)."""
 

@@ -11,6 +11,7 @@ Field names marked *fixed* in the API contract must not be renamed.
 from __future__ import annotations
 
 import math
+from datetime import UTC, datetime
 from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
@@ -50,6 +51,15 @@ def _require_coordinates(values: list[float], name: str) -> None:
     for value in values:
         if abs(value) > MAX_COORDINATE_M:
             raise ValueError(f"{name} must be within ±{MAX_COORDINATE_M:g} m, got {value!r}")
+
+
+#: Longest request id the service records (and echoes from ``X-Request-ID``).
+MAX_REQUEST_ID_LENGTH = 128
+#: Longest robot or cell name of a feedback report.
+MAX_ROBOT_NAME_LENGTH = 200
+
+Outcome = Literal["success", "failure"]
+FailureReason = Literal["no_seal", "dropped", "collision", "unreachable", "other"]
 
 
 class _Request(BaseModel):
@@ -216,6 +226,44 @@ class PredictRequest(PredictOptions):
     depth: DepthImage
 
 
+class FeedbackRequest(_Request):
+    """JSON body of ``POST /v1/feedback``: what happened when a robot tried one grasp."""
+
+    request_id: str = Field(
+        min_length=1, max_length=MAX_REQUEST_ID_LENGTH,
+        description="The request_id of an earlier /v1/predict answer.",
+    )
+    rank: int = Field(ge=0, lt=MAX_TOP_K, description="The rank of the grasp that was tried.")
+    outcome: Outcome
+    reason: FailureReason | None = Field(default=None, description="Why a pick failed.")
+    vacuum: float | None = Field(
+        default=None, description="The vacuum reading, in any unit the cell uses."
+    )
+    robot: str | None = Field(
+        default=None, min_length=1, max_length=MAX_ROBOT_NAME_LENGTH,
+        description="The robot or cell that tried it.",
+    )
+    tried_at: datetime | None = Field(
+        default=None,
+        description="ISO 8601 time of the try; without a zone it is UTC. "
+        "Default: when the feedback is received.",
+    )
+
+    @field_validator("vacuum")
+    @classmethod
+    def _finite_vacuum(cls, value: float | None) -> float | None:
+        if value is not None and not math.isfinite(value):
+            raise ValueError("must be finite")
+        return value
+
+    @field_validator("tried_at")
+    @classmethod
+    def _utc(cls, value: datetime | None) -> datetime | None:
+        if value is None:
+            return None
+        return value.replace(tzinfo=UTC) if value.tzinfo is None else value.astimezone(UTC)
+
+
 # --------------------------------------------------------------------------- responses
 
 
@@ -279,3 +327,72 @@ class ModelsResponse(_Response):
 class HealthResponse(_Response):
     status: str
     detail: str | None = None
+
+
+# --------------------------------------------------------------------------- feedback
+
+
+class FeedbackResponse(_Response):
+    """Answer of ``POST /v1/feedback`` (201 recorded, 200 an exact repeat)."""
+
+    feedback_id: str
+    request_id: str
+    rank: int
+    outcome: Outcome
+    recorded_at: datetime
+
+
+class FeedbackRecord(_Response):
+    """One recorded try, as ``GET /v1/requests/{request_id}`` lists it."""
+
+    feedback_id: str
+    rank: int
+    outcome: Outcome
+    reason: FailureReason | None = None
+    vacuum: float | None = None
+    robot: str | None = None
+    tried_at: datetime
+    recorded_at: datetime
+
+
+class RecordedAnswer(PredictResponse):
+    """``GET /v1/requests/{request_id}``: the recorded answer and its feedback."""
+
+    recorded_at: datetime
+    request: dict[str, object] = Field(
+        default_factory=dict,
+        description="What was asked: `intrinsics`, `camera_to_base` and the other options "
+        "(`mask` says only whether there was one).",
+    )
+    feedback: list[FeedbackRecord] = Field(default_factory=list)
+    frame_recorded: bool = Field(
+        default=False, description="Whether the depth frame is kept in the data directory."
+    )
+
+
+class OutcomeStats(_Response):
+    total: int
+    successes: int
+    success_rate: float | None = Field(description="successes / total; null when total is 0.")
+
+
+class ModelOutcomeStats(OutcomeStats):
+    name: str
+    version: str
+    policy: str
+
+
+class PolicyOutcomeStats(OutcomeStats):
+    policy: str
+
+
+class RankOutcomeStats(OutcomeStats):
+    rank: int
+
+
+class FeedbackStats(OutcomeStats):
+    """``GET /v1/feedback/stats``: success rates over the reported tries."""
+
+    by_model: list[ModelOutcomeStats] = Field(default_factory=list)
+    by_policy: list[PolicyOutcomeStats] = Field(default_factory=list)
+    by_rank: list[RankOutcomeStats] = Field(default_factory=list)

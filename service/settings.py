@@ -35,6 +35,23 @@ DEFAULT_RETRY_AFTER_S = 1
 DEFAULT_GRACEFUL_SHUTDOWN_S = 30.0
 #: Shortest API key accepted: shorter keys are guessable.
 MIN_API_KEY_LENGTH = 16
+#: Default data directory (embedded database, recorded frames), relative to the
+#: working directory of the process.
+DEFAULT_DATA_DIR = Path("data/suction-grasp")
+#: File name of the embedded database inside the data directory.
+DATABASE_FILE = "suction-grasp.sqlite3"
+#: Default cap on the recorded frames on disk, bytes (about 3,000 640x480 frames).
+DEFAULT_FRAMES_MAX_BYTES = 2 * 1024**3
+#: Default time a frame is held in memory waiting for a failure report (``failures``).
+DEFAULT_FRAME_HOLD_S = 300.0
+#: Default memory for frames held in ``failures`` mode, bytes (about 100 640x480 frames).
+DEFAULT_FRAME_HOLD_BYTES = 128 * 1024**2
+#: Default answers waiting for the background writer before new ones are dropped.
+DEFAULT_RECORD_QUEUE = 1000
+#: Default time a database statement waits for a lock or a connection, seconds.
+DEFAULT_DATABASE_TIMEOUT_S = 5.0
+#: Default number of recent outcomes behind the sliding success-rate gauge.
+DEFAULT_FEEDBACK_WINDOW = 100
 
 
 def _split_csv(value: object) -> object:
@@ -101,6 +118,31 @@ class Settings(BaseSettings):
         default=False, description="Also require a key on /healthz, /readyz and /metrics."
     )
 
+    # -- pick-outcome feedback: recorded answers, outcomes and frames
+    data_dir: Path = Field(
+        default=DEFAULT_DATA_DIR,
+        description="Where the embedded SQLite database and recorded frames live; created "
+        "on first start. Relative paths are relative to the working directory.",
+    )
+    database_url: SecretStr | None = Field(
+        default=None,
+        description="SQLAlchemy URL of the database, e.g. "
+        "postgresql+psycopg://user:pass@host/db; unset: SQLite in data_dir.",
+    )
+    record_answers: bool = Field(
+        default=True, description="Record every /v1/predict answer (feedback needs it)."
+    )
+    record_frames: Literal["off", "failures", "all"] = Field(
+        default="off",
+        description="Keep depth frames: never, those a failure is reported for, or all.",
+    )
+    frames_max_bytes: int = Field(default=DEFAULT_FRAMES_MAX_BYTES, gt=0)
+    frame_hold_s: float = Field(default=DEFAULT_FRAME_HOLD_S, gt=0.0)
+    frame_hold_bytes: int = Field(default=DEFAULT_FRAME_HOLD_BYTES, ge=0)
+    record_queue: int = Field(default=DEFAULT_RECORD_QUEUE, ge=1)
+    database_timeout_s: float = Field(default=DEFAULT_DATABASE_TIMEOUT_S, gt=0.0)
+    feedback_window: int = Field(default=DEFAULT_FEEDBACK_WINDOW, ge=1)
+
     # -- logging
     log_format: Literal["json", "text"] = "json"
     log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = "INFO"
@@ -109,6 +151,11 @@ class Settings(BaseSettings):
     @classmethod
     def _lists_from_csv(cls, value: object) -> object:
         return _split_csv(value)
+
+    @field_validator("record_frames", mode="before")
+    @classmethod
+    def _lower_mode(cls, value: object) -> object:
+        return value.lower() if isinstance(value, str) else value
 
     @field_validator("log_level", mode="before")
     @classmethod
@@ -144,3 +191,9 @@ class Settings(BaseSettings):
                 if key:
                     keys.append(key)
         return tuple(keys)
+
+    def resolved_database_url(self) -> str:
+        """The database URL: ``database_url``, else SQLite in ``data_dir``."""
+        if self.database_url is not None:
+            return self.database_url.get_secret_value()
+        return f"sqlite:///{(self.data_dir / DATABASE_FILE).as_posix()}"

@@ -7,6 +7,9 @@ the lifespan, its policy registry (models loaded once) and inference limiter, al
 Middleware, outermost first: request context (request id, access log, metrics, last-
 resort 500) → API-key check (when enabled; before any body is read) → body limit →
 FastAPI (routing, validation, the error handlers of ``service.api.errors``).
+
+The lifespan also opens the feedback database (``service.feedback``): every predict
+answer is queued for its background writer, and the feedback routes read and write it.
 """
 
 from __future__ import annotations
@@ -35,7 +38,8 @@ from service.api.registry import (
     default_predictor_factory,
     load_learned_model,
 )
-from service.api.routes import health, models, predict
+from service.api.routes import feedback, health, models, predict
+from service.feedback.service import FeedbackService
 from service.settings import Settings
 
 logger = logging.getLogger(__name__)
@@ -91,8 +95,13 @@ def create_app(
         ready, reason = registry.readiness()
         metrics.set_models(registry.identities())
         metrics.ready.set(1 if ready else 0)
+        metrics.set_success_window(settings.feedback_window)
+        # A database that is down does not stop the service: predict answers, answers
+        # wait in the recorder's queue and feedback is 503 until the database is back.
+        feedback_service = await run_in_threadpool(FeedbackService.open, settings, metrics)
         app.state.registry = registry
         app.state.limiter = limiter
+        app.state.feedback = feedback_service
         if ready:
             logger.info("ready: %s (default policy %s)", reason, registry.default_policy)
         else:
@@ -102,6 +111,8 @@ def create_app(
         finally:
             app.state.limiter = None
             await run_in_threadpool(limiter.shutdown)
+            app.state.feedback = None
+            await run_in_threadpool(feedback_service.close)
             logger.info("stopped")
 
     app = FastAPI(
@@ -117,10 +128,12 @@ def create_app(
     app.state.metrics = metrics
     app.state.registry = None
     app.state.limiter = None
+    app.state.feedback = None
     install_error_handlers(app)
     app.include_router(health.router)
     app.include_router(models.router)
     app.include_router(predict.router)
+    app.include_router(feedback.router)
     app.openapi = lambda: build_openapi(app)  # type: ignore[method-assign]
 
     # add_middleware wraps: the last one added is the outermost.

@@ -14,6 +14,7 @@ from service.api.limiter import InferenceLimiter
 from service.api.metrics import ServiceMetrics
 from service.api.registry import CODE_NOT_READY, PolicyRegistry
 from service.errors import ServiceUnavailableError
+from service.feedback.service import FeedbackService
 from service.settings import Settings
 
 STARTING_MESSAGE = "the service is starting; models are not loaded yet"
@@ -47,7 +48,16 @@ def get_limiter(request: Request) -> InferenceLimiter:
     return limiter
 
 
+def get_feedback(request: Request) -> FeedbackService:
+    """The feedback service; 503 until the lifespan has opened it."""
+    feedback: FeedbackService | None = getattr(request.app.state, "feedback", None)
+    if feedback is None:
+        raise ServiceUnavailableError(STARTING_MESSAGE, code=CODE_NOT_READY)
+    return feedback
+
+
 SettingsDep = Annotated[Settings, Depends(get_settings)]
 MetricsDep = Annotated[ServiceMetrics, Depends(get_metrics)]
 RegistryDep = Annotated[PolicyRegistry, Depends(get_registry)]
 LimiterDep = Annotated[InferenceLimiter, Depends(get_limiter)]
+FeedbackDep = Annotated[FeedbackService, Depends(get_feedback)]

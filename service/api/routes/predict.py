@@ -159,7 +159,7 @@ def predict(
     policy, predictor = registry.select(body.options.policy, body.options.model)
     state[STATE_LOG_FIELDS]["policy"] = policy
 
-    def job() -> tuple[Prediction, float, float]:
+    def job() -> tuple[Prediction, float, float, np.ndarray, np.ndarray | None]:
         started = time.perf_counter()
         depth_m, mask = _decode(body, settings.max_image_pixels)
         intrinsics = CameraIntrinsics.from_schema(body.options.intrinsics)
@@ -176,14 +176,19 @@ def predict(
                 f"policy '{policy}' failed while answering ({type(exc).__name__}); "
                 f"the server log has the details under request id {request_id}"
             ) from exc
-        return prediction, (decoded - started) * _MS_PER_S, started
+        return prediction, (decoded - started) * _MS_PER_S, started, depth_m, mask
 
-    prediction, decode_ms, job_started = limiter.run(job, deadline)
+    prediction, decode_ms, job_started, depth_m, mask = limiter.run(job, deadline)
     timings_ms = {STAGE_DECODE: decode_ms, **prediction.timings_ms}
     timings_ms[STAGE_QUEUE] = (job_started - entered) * _MS_PER_S
     response = to_response(prediction, request_id, timings_ms)
     timings_ms[STAGE_TOTAL] = (time.perf_counter() - entered) * _MS_PER_S
     response.timings_ms = {k: round(v, 3) for k, v in timings_ms.items()}
+
+    # Recorded for feedback by a background writer: a queue insert, never a database call.
+    feedback = getattr(request.app.state, "feedback", None)
+    if feedback is not None and settings.record_answers:
+        feedback.record(response, body.options, depth_m, mask)
 
     metrics.observe_stages(timings_ms, prediction.policy)
     metrics.grasps_returned.observe(len(response.grasps))
