@@ -88,6 +88,8 @@ class FrameStore:
         self.evicted = 0
         self.root.mkdir(parents=True, exist_ok=True)
         self._scan()
+        with self._lock:
+            self._evict()  # a lowered cap applies from the start
 
     def _scan(self) -> None:
         found = []

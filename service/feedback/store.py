@@ -155,8 +155,10 @@ def insert_ignoring_duplicates(connection: Connection, rows: Sequence[Mapping[st
                 connection.execute(insert(tables.answers), [dict(row)])
                 written += 1
         return written
-    result = connection.execute(statement, [dict(r) for r in rows])
-    return max(int(result.rowcount or 0), 0)
+    # RETURNING counts the rows written (rowcount of an executemany is unreliable).
+    result = connection.execute(statement.returning(tables.answers.c.request_id),
+                                [dict(r) for r in rows])
+    return len(result.all())
 
 
 class FeedbackStore:
