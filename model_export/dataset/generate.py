@@ -18,10 +18,10 @@ from model_export.dataset.record import SceneRecord
 from model_export.dataset.splits import ObjectSplit, scene_split
 from model_export.labels.labeller import DEFAULT_POSITIVE_THRESHOLD, label_points
 from model_export.objects.catalog import DEFAULT_CATALOG_SEED, ObjectCatalog
-from model_export.render.raycast import render_view, stereo_shadow_mask
+from model_export.render.raycast import RenderedView, render_view, stereo_shadow_mask
 from model_export.render.sensor import DEPTH_UNIT_M, SensorModel, apply_sensor_model
 from model_export.scenes.cameras import SENSOR_PRESETS, SensorPreset
-from model_export.scenes.scene import make_scene
+from model_export.scenes.scene import Scene, make_scene
 from service.geometry.preprocess import PreprocessParams, preprocess, sample_network_input
 from service.types import DEFAULT_CUP_RADIUS_M
 
@@ -84,6 +84,23 @@ def scene_id(seed: int, index: int) -> str:
     return f"{seed}-{index:07d}"
 
 
+def observe(scene: Scene, rng: np.random.Generator) -> tuple[RenderedView, SensorModel, np.ndarray]:
+    """What the scene's camera reports: the noiseless render, the sensor model drawn for
+    the scene's preset, and the sensor's depth image (H, W) uint16 millimetres."""
+    view = render_view(scene.raycaster(), scene.intrinsics, scene.T_base_cam)
+    sensor = SensorModel.sample(scene.preset, scene.intrinsics.fx, rng)
+    shadow = None
+    if sensor.stereo_shadows:
+        shadow = stereo_shadow_mask(
+            scene.raycaster(), view, scene.T_base_cam, scene.preset.baseline_m
+        )
+    depth_mm = apply_sensor_model(
+        view.depth_m, view.cos_incidence, sensor, rng, shadow,
+        instance_map=scene.instance_of_geometry(view.geometry),
+    )
+    return view, sensor, depth_mm
+
+
 class SceneGenerator:
     """Generates labelled scenes; holds the per-process object cache."""
 
@@ -118,17 +135,7 @@ class SceneGenerator:
         cfg = self.config
         sid = scene_id(cfg.seed, index)
         scene = make_scene(sid, cfg.kind, pool, self.catalog, rng, presets=cfg.presets())
-        view = render_view(scene.raycaster(), scene.intrinsics, scene.T_base_cam)
-        sensor = SensorModel.sample(scene.preset, scene.intrinsics.fx, rng)
-        shadow = None
-        if sensor.stereo_shadows:
-            shadow = stereo_shadow_mask(
-                scene.raycaster(), view, scene.T_base_cam, scene.preset.baseline_m
-            )
-        depth_mm = apply_sensor_model(
-            view.depth_m, view.cos_incidence, sensor, rng, shadow,
-            instance_map=scene.instance_of_geometry(view.geometry),
-        )
+        view, sensor, depth_mm = observe(scene, rng)
         depth_m = depth_mm.astype(np.float32) * np.float32(DEPTH_UNIT_M)
         cloud = preprocess(
             depth_m, scene.intrinsics, scene.T_base_cam, cfg.preprocess,

@@ -152,14 +152,15 @@ def stereo_shadow_mask(
 ) -> np.ndarray:
     """(H, W) bool: surface points the second imager cannot see (stereo "shadow").
 
-    The depth comes from the left imager at the camera origin; the right imager sits at
-    ``+baseline_m`` along the camera x axis. A point whose segment to the right imager
-    is blocked has no stereo match, so the sensor reports no depth there. Zero baseline
-    (time of flight) casts no shadow.
+    The depth comes from the imager at the camera origin; the second viewpoint (the
+    right imager of a stereo pair, or the projector of a structured-light sensor) sits
+    at ``baseline_m`` along the camera x axis (negative: to the left). A point whose
+    segment to it is blocked has no match, so the sensor reports no depth there. Zero
+    baseline (time of flight) casts no shadow.
     """
     hit = view.geometry != NO_HIT
     shadow = np.zeros(hit.shape, dtype=bool)
-    if baseline_m <= 0 or not np.any(hit):
+    if baseline_m == 0 or not np.any(hit):
         return shadow
     right_base = T_base_cam[:3, 3] + baseline_m * T_base_cam[:3, 0]
     points = view.points_base_m[hit].astype(np.float64)

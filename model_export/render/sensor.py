@@ -4,20 +4,26 @@ Applied in this order to the z-depth image (metres), all randomness from one
 ``np.random.Generator``:
 
 1. **Axial noise**, zero mean, standard deviation ``sigma_z(z)``:
-   stereo: ``sigma_z = z^2 * disparity_noise_px / (focal_px * baseline_m)`` (the
-   stereo error law: disparity d = f b / z, so dz = z^2 dd / (f b)); time of flight:
-   ``sigma_z = tof_noise_floor_m + tof_noise_fraction * z``. The noise field mixes an
-   independent per-pixel part and a spatially smooth part (Gaussian blur of width
-   ``noise_correlation_px``, re-normalised to unit variance) with weight
-   ``noise_correlation`` on the variance, like block-matching stereo's correlated
-   error; the per-pixel standard deviation stays ``sigma_z`` exactly.
-2. **Stereo shadows** (computed by ``render.raycast.stereo_shadow_mask``): no depth
-   where the second imager cannot see the point.
+   stereo and structured light: ``sigma_z = z^2 * disparity_noise_px / (focal_px *
+   |baseline_m|)`` (the triangulation error law: disparity d = f b / z, so dz = z^2 dd /
+   (f b)); time of flight: ``sigma_z = tof_noise_floor_m + tof_noise_fraction * z``.
+   The noise field mixes an independent per-pixel part and a spatially smooth part
+   (Gaussian blur of width ``noise_correlation_px``, re-normalised to unit variance)
+   with weight ``noise_correlation`` on the variance, like block-matching stereo's
+   correlated error; the per-pixel standard deviation stays ``sigma_z`` exactly.
+   With ``disparity_step_px`` > 0 (structured light) the disparity is then rounded to
+   that step, so depth comes in steps of ``z^2 * step / (f |b|)``: a staircase that
+   grows with the square of the distance (Primesense-class sensors).
+2. **Shadows** (computed by ``render.raycast.stereo_shadow_mask``): no depth where the
+   second imager (or the projector) cannot see the point.
 3. **Grazing-angle dropout**: no depth with probability rising linearly from 0 at
    incidence ``grazing_start_deg`` to 1 at ``grazing_full_deg``.
 4. **Flying pixels**: at a depth discontinuity (a 4-neighbour closer or farther by
    more than ``discontinuity_m``), with probability ``flying_pixel_probability`` the
    pixel reports a depth mixed uniformly between its own and that neighbour's.
+   **Edge dropout** (``edge_dropout_px`` > 0, structured light, whose pattern cannot be
+   decoded where its window straddles an edge): no depth within that many pixels of a
+   discontinuity.
 5. **Dropout holes**: blobs (a smooth random field thresholded at its quantile) that
    cover exactly ``hole_fraction`` of the image, blob scale ``hole_scale_px``.
    **Hard materials**: each object is, with probability ``material_dropout_probability``,
@@ -69,12 +75,16 @@ class SensorModel:
     quantisation_m: float = DEPTH_UNIT_M
     #: Whether stereo shadows are applied (needs a shadow mask).
     stereo_shadows: bool = True
+    #: Disparity quantisation step in pixels (0: none; structured light).
+    disparity_step_px: float = 0.0
+    #: No depth within this many pixels of a discontinuity (0: none; structured light).
+    edge_dropout_px: int = 0
 
     def sigma_z_m(self, depth_m: np.ndarray) -> np.ndarray:
         """Standard deviation of the axial noise at z-depth ``depth_m`` (metres)."""
         z = np.asarray(depth_m, np.float64)
-        if self.kind == "stereo":
-            return z * z * self.disparity_noise_px / (self.focal_px * self.baseline_m)
+        if self.kind in TRIANGULATING_KINDS:
+            return z * z * self.disparity_noise_px / (self.focal_px * abs(self.baseline_m))
         return self.tof_noise_floor_m + self.tof_noise_fraction * z
 
     def to_dict(self) -> dict:
@@ -84,33 +94,79 @@ class SensorModel:
 
     @classmethod
     def sample(cls, preset: SensorPreset, focal_px: float, rng: np.random.Generator) -> SensorModel:
-        """A random sensor of the preset's kind, spanning good to poor units and scenes."""
-        common = {
-            "focal_px": float(focal_px),
-            "noise_correlation": float(rng.uniform(0.3, 0.8)),
-            "noise_correlation_px": float(rng.uniform(1.0, 2.5)),
-            "grazing_start_deg": float(rng.uniform(65.0, 78.0)),
-            "hole_fraction": float(rng.uniform(0.0, 0.03)),
-            "hole_scale_px": float(rng.uniform(2.0, 8.0)),
-        }
+        """A random sensor of the preset's kind, spanning good to poor units and scenes
+        (the ``TRAINING_RANGES_*``); a structured-light preset gets its fixed model."""
+        if preset.kind == "structured":
+            return cls.structured_light(preset, focal_px)
+        common = {"focal_px": float(focal_px),
+                  **{k: float(rng.uniform(*r)) for k, r in TRAINING_RANGES_COMMON.items()}}
         if preset.kind == "stereo":
             return cls(
                 kind="stereo",
                 baseline_m=preset.baseline_m,
-                disparity_noise_px=float(rng.uniform(0.04, 0.12)),
-                flying_pixel_probability=float(rng.uniform(0.05, 0.35)),
+                **{k: float(rng.uniform(*r)) for k, r in TRAINING_RANGES_STEREO.items()},
                 **common,
             )
         return cls(
             kind="tof",
             baseline_m=0.0,
-            tof_noise_floor_m=float(rng.uniform(0.0005, 0.002)),
-            tof_noise_fraction=float(rng.uniform(0.0005, 0.002)),
-            flying_pixel_probability=float(rng.uniform(0.3, 0.8)),
+            **{k: float(rng.uniform(*r)) for k, r in TRAINING_RANGES_TOF.items()},
             stereo_shadows=False,
             min_depth_m=0.25,
             **common,
         )
+
+    @classmethod
+    def structured_light(cls, preset: SensorPreset, focal_px: float) -> SensorModel:
+        """The second sensor's model (``STRUCTURED_LIGHT``), for evaluation: every
+        constant lies outside the ranges training draws from (tested)."""
+        return cls(focal_px=float(focal_px), baseline_m=preset.baseline_m, **STRUCTURED_LIGHT)
+
+
+#: Ranges ``SensorModel.sample`` draws each training scene's constants from (uniform),
+#: in draw order: for every kind, then for stereo, then for time of flight.
+TRAINING_RANGES_COMMON: dict[str, tuple[float, float]] = {
+    "noise_correlation": (0.3, 0.8),
+    "noise_correlation_px": (1.0, 2.5),
+    "grazing_start_deg": (65.0, 78.0),
+    "hole_fraction": (0.0, 0.03),
+    "hole_scale_px": (2.0, 8.0),
+}
+TRAINING_RANGES_STEREO: dict[str, tuple[float, float]] = {
+    "disparity_noise_px": (0.04, 0.12),
+    "flying_pixel_probability": (0.05, 0.35),
+}
+TRAINING_RANGES_TOF: dict[str, tuple[float, float]] = {
+    "tof_noise_floor_m": (0.0005, 0.002),
+    "tof_noise_fraction": (0.0005, 0.002),
+    "flying_pixel_probability": (0.3, 0.8),
+}
+#: Kinds whose depth comes from triangulation (error growing with depth squared).
+TRIANGULATING_KINDS = ("stereo", "structured")
+
+#: The second sensor's constants (with ``SECOND_SENSOR_PRESET``): a noisier disparity
+#: (0.2 px RMS) quantised to 1/4 px, strongly correlated noise (a decoding window), no
+#: depth 2 px around edges instead of flying pixels, dropout from 55 deg of incidence,
+#: five times the holes in blobs of 12 px, a hard material on 30 % of the objects, and a
+#: 0.45-1.25 m range. Not used by training.
+STRUCTURED_LIGHT: dict = {
+    "kind": "structured",
+    "disparity_noise_px": 0.2,
+    "disparity_step_px": 0.25,
+    "noise_correlation": 0.9,
+    "noise_correlation_px": 3.5,
+    "grazing_start_deg": 55.0,
+    "grazing_full_deg": 80.0,
+    "flying_pixel_probability": 0.0,
+    "edge_dropout_px": 2,
+    "hole_fraction": 0.05,
+    "hole_scale_px": 12.0,
+    "material_dropout_probability": 0.3,
+    "material_dropout_fraction": (0.5, 1.0),
+    "min_depth_m": 0.45,
+    "max_depth_m": 1.25,
+    "stereo_shadows": True,
+}
 
 
 def _blur_variance(width_px: float) -> float:
@@ -148,11 +204,9 @@ def hole_mask(
     return field >= threshold
 
 
-def _flying_pixels(
-    depth_m: np.ndarray, model: SensorModel, rng: np.random.Generator
-) -> np.ndarray:
-    """Depth with flying pixels mixed in at discontinuities (NaN stays NaN)."""
-    out = depth_m.copy()
+def _largest_neighbour_gap(depth_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(H, W) largest |depth jump| to a 4-neighbour (0 where none is valid) and that
+    neighbour's depth (NaN where none)."""
     best_gap = np.zeros(depth_m.shape)
     partner = np.full(depth_m.shape, np.nan)
     padded = np.pad(depth_m, 1, constant_values=np.nan)
@@ -164,11 +218,38 @@ def _flying_pixels(
             better = np.isfinite(gap) & (gap > best_gap)
         best_gap[better] = gap[better]
         partner[better] = neighbour[better]
+    return best_gap, partner
+
+
+def _flying_pixels(
+    depth_m: np.ndarray, model: SensorModel, rng: np.random.Generator
+) -> np.ndarray:
+    """Depth with flying pixels mixed in at discontinuities (NaN stays NaN)."""
+    out = depth_m.copy()
+    best_gap, partner = _largest_neighbour_gap(depth_m)
     edge = best_gap > model.discontinuity_m
     fly = edge & (rng.random(depth_m.shape) < model.flying_pixel_probability)
     mix = rng.random(depth_m.shape)
     out[fly] = depth_m[fly] + mix[fly] * (partner[fly] - depth_m[fly])
     return out
+
+
+def edge_dropout_mask(depth_m: np.ndarray, model: SensorModel) -> np.ndarray:
+    """(H, W) bool: pixels within ``model.edge_dropout_px`` of a depth discontinuity."""
+    if model.edge_dropout_px <= 0:
+        return np.zeros(depth_m.shape, dtype=bool)
+    edge = _largest_neighbour_gap(depth_m)[0] > model.discontinuity_m
+    if model.edge_dropout_px > 1:
+        edge = ndimage.binary_dilation(edge, iterations=model.edge_dropout_px - 1)
+    return edge
+
+
+def quantise_disparity(depth_m: np.ndarray, model: SensorModel) -> np.ndarray:
+    """Depth (H, W) metres whose disparity f |b| / z is rounded to ``disparity_step_px``."""
+    fb = model.focal_px * abs(model.baseline_m)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        steps = np.round(fb / depth_m / model.disparity_step_px)
+        return np.where(steps > 0, fb / (steps * model.disparity_step_px), np.nan)
 
 
 def material_dropout_mask(
@@ -216,13 +297,17 @@ def apply_sensor_model(
     valid = np.isfinite(depth)
     noise = correlated_unit_noise(shape, model.noise_correlation, model.noise_correlation_px, rng)
     noisy = np.where(valid, depth + noise * model.sigma_z_m(np.where(valid, depth, 0.0)), np.nan)
+    if model.disparity_step_px > 0:
+        noisy = quantise_disparity(noisy, model)
     if model.stereo_shadows and shadow_mask is not None:
         noisy[shadow_mask] = np.nan
     angle_deg = np.rad2deg(np.arccos(np.clip(cos_incidence, 0.0, 1.0)))
     span = max(model.grazing_full_deg - model.grazing_start_deg, 1e-6)
     p_grazing = np.clip((angle_deg - model.grazing_start_deg) / span, 0.0, 1.0)
     noisy[rng.random(shape) < p_grazing] = np.nan
+    edges = edge_dropout_mask(noisy, model)
     noisy = _flying_pixels(noisy, model, rng)
+    noisy[edges] = np.nan
     noisy[hole_mask(shape, model.hole_fraction, model.hole_scale_px, rng)] = np.nan
     if instance_map is not None:
         noisy[material_dropout_mask(instance_map, model, rng)] = np.nan

@@ -4,11 +4,16 @@ Intrinsics are typical factory values of the depth streams (RealSense D415 / D43
 stereo, Azure Kinect time of flight); each draw perturbs them slightly, as units vary
 from one camera to the next. The camera frame is OpenCV's (+x right, +y down, +z
 forward); the base frame has +z up.
+
+``SENSOR_PRESETS`` are the sensors of training. ``SECOND_SENSOR_PRESET`` is a
+structured-light scanner that no training scene uses (another resolution, a narrower
+field of view, a projector on the other side and a farther working range); the
+transfer evaluation renders with it to measure what a different camera does.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -32,7 +37,12 @@ class SensorPreset:
     """A depth stream: image size, nominal intrinsics and the physics that shape noise.
 
     ``kind`` is "stereo" (active IR stereo; shadows along the baseline, error growing
-    with depth squared) or "tof" (time of flight; near-constant error, flying pixels).
+    with depth squared), "tof" (time of flight; near-constant error, flying pixels) or
+    "structured" (a projected pattern triangulated by one camera; quantised disparity,
+    no depth along edges). ``baseline_m`` is the signed offset along camera +x of the
+    second viewpoint (the right imager, or the projector; negative = to the left),
+    which decides on which side of an object its shadow falls. ``working_distance_m``
+    is the range of camera distances to the scene it is mounted at.
     """
 
     name: str
@@ -42,6 +52,7 @@ class SensorPreset:
     fx: float
     fy: float
     baseline_m: float
+    working_distance_m: tuple[float, float] = CAMERA_DISTANCE_RANGE_M
 
     def intrinsics(self, rng: np.random.Generator | None = None) -> CameraIntrinsics:
         fx, fy = self.fx, self.fy
@@ -56,10 +67,8 @@ class SensorPreset:
     def scaled(self, width: int, height: int) -> SensorPreset:
         """The same sensor at a smaller image size (same field of view); for tests."""
         s = width / self.width
-        return SensorPreset(
-            self.name, self.kind, width, height, self.fx * s, self.fy * height / self.height,
-            self.baseline_m,
-        )
+        return replace(self, width=width, height=height, fx=self.fx * s,
+                       fy=self.fy * height / self.height)
 
 
 #: D435: 87 deg horizontal FOV, 50 mm baseline. D415: 65 deg, 55 mm. Azure Kinect NFOV
@@ -73,6 +82,15 @@ SENSOR_PRESETS: tuple[SensorPreset, ...] = (
     SensorPreset("d415_1280x720", "stereo", 1280, 720, 915.0, 915.0, 0.055),
     SensorPreset("azure_kinect_nfov_640x576", "tof", 640, 576, 504.0, 504.0, 0.0),
     SensorPreset("azure_kinect_wfov_512x512", "tof", 512, 512, 252.0, 252.0, 0.0),
+)
+
+#: The second sensor (evaluation only): a structured-light scanner with a PhoXi-M-like
+#: image (1032x772, about 49 x 38 deg, narrower than every training preset), its
+#: projector 75 mm to the LEFT of the camera (training shadows fall to the right) and a
+#: working range of 0.6-1.1 m. Its noise model is ``SensorModel.structured_light``.
+SECOND_SENSOR_PRESET = SensorPreset(
+    "structured_light_1032x772", "structured", 1032, 772, 1130.0, 1130.0, -0.075,
+    working_distance_m=(0.6, 1.1),
 )
 
 

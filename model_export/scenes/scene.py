@@ -351,12 +351,15 @@ def make_scene(
     catalog: ObjectCatalog,
     rng: np.random.Generator,
     presets: tuple[SensorPreset, ...] = SENSOR_PRESETS,
+    clutter_objects: tuple[int, int] = CLUTTER_OBJECTS_RANGE,
 ) -> Scene:
     """A random scene of ``kind`` ("single", "clutter" or "mixed") from objects in ``pool``.
 
     Draws, in order: the concrete kind and support, table height and scene centre, the
-    objects (with replacement from ``pool``), their drops, the sensor and the camera.
-    A clutter scene keeps at least one object even if others could not be placed.
+    objects (with replacement from ``pool``; ``clutter_objects`` is the inclusive range
+    of their number in clutter), their drops, the sensor and the camera (at the
+    sensor's working distance). A clutter scene keeps at least one object even if
+    others could not be placed.
     """
     if kind not in KINDS:
         raise ValueError(f"kind must be one of {KINDS}, got {kind!r}")
@@ -374,7 +377,7 @@ def make_scene(
         object_ids = draw_objects(pool, 1, rng)
         spread = np.zeros(2)
     else:
-        n = int(rng.integers(CLUTTER_OBJECTS_RANGE[0], CLUTTER_OBJECTS_RANGE[1] + 1))
+        n = int(rng.integers(clutter_objects[0], clutter_objects[1] + 1))
         object_ids = draw_objects(pool, n, rng)
         spread = np.full(2, rng.uniform(*CLUTTER_RADIUS_RANGE_M))
     if support == "bin":
@@ -396,7 +399,7 @@ def make_scene(
     target = np.array([*centre_xy, table_z + 0.5 * (dropper.top_z() - table_z)])
     if support == "bin":
         target[2] = table_z + 0.05
-    T_base_cam = random_camera_pose(target, rng)
+    T_base_cam = random_camera_pose(target, rng, distance_range_m=preset.working_distance_m)
     return Scene(
         scene_id=scene_id,
         kind=kind,

@@ -1,0 +1,163 @@
+"""Figures of a transfer run from its per-scene and per-frame records, as JSON rows and
+markdown tables."""
+
+from __future__ import annotations
+
+from collections import Counter, defaultdict
+from collections.abc import Iterable
+
+import numpy as np
+
+from model_export.labels.grasps import CAUSES
+from model_export.transfer.synthetic import FALLBACK_TRIES
+
+NO_GRASP = "no_grasp"
+FAILURE_CAUSES = (*CAUSES, NO_GRASP)
+
+
+def _mean(values: Iterable[float]) -> float | None:
+    arr = np.asarray(list(values), np.float64)
+    return float(arr.mean()) if arr.size else None
+
+
+def _median(values: Iterable[float]) -> float | None:
+    arr = np.asarray(list(values), np.float64)
+    return float(np.median(arr)) if arr.size else None
+
+
+def synthetic_row(records: list[dict]) -> dict:
+    """Top-1 and within-3 success, the top-1 approach error and failures by cause."""
+    top1 = [bool(r["success"][0]) if r["num_grasps"] else False for r in records]
+    within = [any(r["success"][:FALLBACK_TRIES]) for r in records]
+    causes: Counter[str] = Counter()
+    near_edge_seal = 0
+    on_object = [r for r in records if r["num_grasps"] and r["instance"][0] >= 0]
+    for r in records:
+        if not r["num_grasps"]:
+            causes[NO_GRASP] += 1
+        elif not r["success"][0]:
+            causes[r["causes"][0]] += 1
+            near_edge_seal += int(r["causes"][0] == "seal" and r["near_edge"][0])
+    angles = [r["angle_error_deg"][0] for r in on_object if r["angle_error_deg"][0] is not None]
+    grasps = sum(r["num_grasps"] for r in records)
+    background = sum(c == "background" for r in records for c in r["causes"])
+    return {
+        "scenes": len(records),
+        "top1_success": _mean(top1),
+        f"success_within_{FALLBACK_TRIES}": _mean(within),
+        "top1_angle_error_deg_median": _median(angles),
+        "top1_angle_error_deg_mean": _mean(angles),
+        "top1_seal_mean": _mean(r["seal"][0] for r in on_object),
+        "top1_wrench_mean": _mean(r["wrench"][0] for r in on_object),
+        "top1_failures": {c: int(causes.get(c, 0)) for c in FAILURE_CAUSES},
+        "top1_seal_failures_near_edge": near_edge_seal,
+        "top5_background_fraction": background / grasps if grasps else None,
+        "mean_total_ms": _mean(r["total_ms"] for r in records),
+    }
+
+
+def synthetic_rows(records: list[dict]) -> list[dict]:
+    """One row per (sensor, kind, policy), kinds then "all"."""
+    groups: dict[tuple[str, str, str], list[dict]] = defaultdict(list)
+    for r in records:
+        groups[(r["sensor"], r["kind"], r["policy"])].append(r)
+        groups[(r["sensor"], "all", r["policy"])].append(r)
+    order = {"single": 0, "clutter": 1, "all": 2}
+    keys = sorted(groups, key=lambda k: (k[0], order.get(k[1], 3), k[2]))
+    return [{"sensor": s, "kind": k, "policy": p, **synthetic_row(groups[(s, k, p)])}
+            for s, k, p in keys]
+
+
+def per_object_rows(records: list[dict]) -> list[dict]:
+    """Top-1 success of single-object scenes per object, sensor and policy."""
+    groups: dict[tuple[str, str, str], list[bool]] = defaultdict(list)
+    for r in records:
+        if r["kind"] == "single":
+            groups[(r["sensor"], r["objects"][0], r["policy"])].append(
+                bool(r["num_grasps"]) and bool(r["success"][0]))
+    return [{"sensor": s, "object": o, "policy": p, "scenes": len(v),
+             "top1_success": _mean(v)} for (s, o, p), v in sorted(groups.items())]
+
+
+def real_rows(records: list[dict]) -> list[dict]:
+    """Per policy: top-1 on an object, and top-5 grasps off the objects."""
+    groups: dict[str, list[dict]] = defaultdict(list)
+    for r in records:
+        groups[r["policy"]].append(r)
+    rows = []
+    for policy, rs in sorted(groups.items()):
+        grasps = sum(r["num_grasps"] for r in rs)
+        rows.append({
+            "policy": policy,
+            "frames": len(rs),
+            "top1_on_object": _mean(bool(r["on_object"][:1] == [True]) for r in rs),
+            "frames_with_top5_off_object": sum(r["top5_off_object"] > 0 for r in rs),
+            "top5_off_object_fraction": (sum(r["top5_off_object"] for r in rs) / grasps
+                                         if grasps else None),
+        })
+    return rows
+
+
+def _pct(value: float | None) -> str:
+    return "–" if value is None else f"{100 * value:.1f} %"
+
+
+def _num(value: float | None, fmt: str = "{:.1f}") -> str:
+    return "–" if value is None else fmt.format(value)
+
+
+def synthetic_table(rows: list[dict]) -> str:
+    head = ("| sensor | kind | policy | scenes | top-1 | within 3 | approach error, median ° "
+            "| top-1 failures: background | seal (near an edge) | wrench | collision "
+            "| no grasp |")
+    lines = [head, "|---" * 12 + "|"]
+    for r in rows:
+        f = r["top1_failures"]
+        lines.append(
+            f"| {r['sensor']} | {r['kind']} | {r['policy']} | {r['scenes']} "
+            f"| {_pct(r['top1_success'])} | {_pct(r[f'success_within_{FALLBACK_TRIES}'])} "
+            f"| {_num(r['top1_angle_error_deg_median'])} | {f['background']} "
+            f"| {f['seal']} ({r['top1_seal_failures_near_edge']}) | {f['wrench']} "
+            f"| {f['collision']} | {f[NO_GRASP]} |")
+    return "\n".join(lines)
+
+
+def real_table(rows: list[dict]) -> str:
+    lines = ["| policy | frames | top-1 on an object | frames with a top-5 grasp off the "
+             "objects | top-5 grasps off the objects |", "|---" * 5 + "|"]
+    for r in rows:
+        lines.append(f"| {r['policy']} | {r['frames']} | {_pct(r['top1_on_object'])} "
+                     f"| {r['frames_with_top5_off_object']} "
+                     f"| {_pct(r['top5_off_object_fraction'])} |")
+    return "\n".join(lines)
+
+
+def real_frame_table(records: list[dict]) -> str:
+    policies = sorted({r["policy"] for r in records})
+    frames: dict[str, dict[str, dict]] = defaultdict(dict)
+    for r in records:
+        frames[r["frame"]][r["policy"]] = r
+    head = "| frame | extrinsics | mask | " + " | ".join(
+        f"{p}: top-1 on object | {p}: top-5 off / returned | {p}: best score" for p in policies
+    ) + " |"
+    lines = [head, "|---" * (3 + 3 * len(policies)) + "|"]
+    for name, by_policy in frames.items():
+        first = next(iter(by_policy.values()))
+        cells = [name, first["extrinsics"], first["mask_source"]]
+        for p in policies:
+            r = by_policy.get(p)
+            if r is None:
+                cells += ["–", "–", "–"]
+                continue
+            top1 = "yes" if r["on_object"][:1] == [True] else "no"
+            best = max(r["scores"]) if r["scores"] else None
+            cells += [top1, f"{r['top5_off_object']} / {r['num_grasps']}", _num(best, "{:.2f}")]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def object_table(rows: list[dict]) -> str:
+    lines = ["| sensor | object | policy | single scenes | top-1 |", "|---" * 5 + "|"]
+    lines += [f"| {r['sensor']} | {r['object']} | {r['policy']} | {r['scenes']} "
+              f"| {_pct(r['top1_success'])} |" for r in rows]
+    return "\n".join(lines)
