@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import sqlite3
+import time
 from datetime import UTC, datetime
 
 import pytest
@@ -232,3 +233,55 @@ def test_a_locked_database_is_503_with_retry_after_while_predict_answers(h, tmp_
             holder.execute("ROLLBACK")
             holder.close()
         assert report(client, answer["request_id"]).status_code == 201
+
+
+def _drained(client) -> None:
+    recorder = client.app.state.feedback.recorder
+    deadline = time.monotonic() + 10
+    while recorder.pending_count():
+        assert time.monotonic() < deadline, "answers not written"
+        time.sleep(0.01)
+
+
+def test_two_replicas_on_one_postgres_give_the_same_stats_as_one(h, tmp_path, postgres_url):
+    first = h.Settings(data_dir=tmp_path / "a", database_url=postgres_url)
+    second = h.Settings(data_dir=tmp_path / "b", database_url=postgres_url)
+    with h.probe_client(first) as (a, _), h.probe_client(second) as (b, _):
+        answers = [predict(a if i % 2 else b, h)["request_id"] for i in range(6)]
+        _drained(a)
+        _drained(b)
+        for i, request_id in enumerate(answers):  # each reported to the other replica
+            replica = b if i % 2 else a
+            outcome = "success" if i % 3 else "failure"
+            assert report(replica, request_id, 0, outcome).status_code == 201
+            assert report(a if i % 2 else b, request_id, 0, outcome).status_code == 200
+        stats_a = a.get("/v1/feedback/stats").json()
+        stats_b = b.get("/v1/feedback/stats").json()
+    assert stats_a == stats_b
+    assert (stats_a["total"], stats_a["successes"]) == (6, 4)
+
+
+def test_postgres_down_is_503_while_predict_answers_then_it_recovers(h, tmp_path,
+                                                                     private_postgres):
+    url = private_postgres.create_database()
+    settings = h.Settings(data_dir=tmp_path, database_url=url, database_timeout_s=1.0,
+                          retry_after_s=2)
+    with h.probe_client(settings) as (client, _):
+        before = predict(client, h)
+        assert report(client, before["request_id"]).status_code == 201
+        private_postgres.stop("immediate")
+        during = predict(client, h)  # answered; its record waits in the queue
+        response = report(client, during["request_id"])
+        h.assert_error(response, 503, "database_unavailable")
+        assert response.headers["Retry-After"] == "2"
+        h.assert_error(client.get("/v1/feedback/stats"), 503, "database_unavailable")
+        h.assert_error(client.get(f"/v1/requests/{before['request_id']}"), 503,
+                       "database_unavailable")
+        private_postgres.start()
+        deadline = time.monotonic() + 20
+        while (status := report(client, during["request_id"]).status_code) == 503:
+            assert time.monotonic() < deadline, "feedback did not recover"
+            time.sleep(0.2)
+        assert status == 201
+        stats = client.get("/v1/feedback/stats").json()
+        assert stats["total"] == 2
