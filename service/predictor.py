@@ -1,10 +1,12 @@
 """``Predictor``: depth image in, ranked grasps out. Pure numpy; no web framework.
 
-preprocess (the policy's ``PreprocessParams``) -> policy candidates -> ranking
-(exclude, approach cone, min separation, top_k) -> poses (quaternion, pre-grasp).
+preprocess (the policy's ``PreprocessParams``) -> scene model (``service.scene``:
+support, up, region of interest, instances) -> policy candidates -> verification and
+refinement (``service.scoring.verify``) -> ranking (exclude, approach cone, min
+separation, spread across instances, top_k) -> poses (quaternion, pre-grasp).
 Per-stage milliseconds go to ``Prediction.timings_ms`` under "backproject",
-"preprocess", "normals", "inference", "postprocess" and "total" (the route adds
-"decode"); a policy may add its own (the learned one adds "sample").
+"preprocess", "normals", "scene", "inference", "verify", "postprocess" and "total" (the
+route adds "decode"); a policy may add its own (the learned one adds "sample").
 """
 
 from __future__ import annotations
@@ -18,11 +20,17 @@ import numpy as np
 from service.errors import InvalidFieldError
 from service.geometry.camera import CameraIntrinsics
 from service.geometry.preprocess import Cloud, preprocess
-from service.geometry.transform import transform_directions, validate_rigid
+from service.geometry.transform import (
+    transform_directions,
+    transform_points,
+    validate_rigid,
+)
 from service.policies import Policy, RequestAwarePolicy
 from service.pose.grasp_pose import DEFAULT_STANDOFF_M, grasp_quaternions, pregrasp_position
 from service.pose.ranking import rank_grasps
-from service.types import GraspResult, Prediction, PredictParams
+from service.scene import Scene, SceneParams, build_scene
+from service.scoring.verify import VerifiedCandidates, VerifyParams, verify_candidates
+from service.types import DEFAULT_CUP_RADIUS_M, GraspResult, Prediction, PredictParams
 
 logger = logging.getLogger(__name__)
 
@@ -32,6 +40,17 @@ WARN_NO_DEPTH = "no valid depth reading in the image (every pixel is 0, NaN or i
 WARN_EMPTY_ROI = "no depth reading inside the mask, workspace and depth range"
 WARN_NO_GRASPS = "no graspable surface found"
 WARN_ALL_FILTERED = "every candidate was removed by exclude / max_approach_angle_deg"
+#: Below this best score an answer says the cell should re-image or call for help.
+LOW_CONFIDENCE_SCORE = 0.3
+#: Each earlier pick on the same object instance scales a candidate's ranking score by
+#: this, so that after a failed pick the next try is on another object when one scores
+#: comparably.
+INSTANCE_SPREAD_DECAY = 0.7
+
+
+def low_confidence_warning(best: float) -> str:
+    return (f"the best grasp scores only {best:.2f} (below {LOW_CONFIDENCE_SCORE}): "
+            "consider re-imaging the scene or asking for help before trying it")
 
 
 def _ms(start: float) -> float:
@@ -53,12 +72,16 @@ class Predictor:
         default_policy: str,
         *,
         standoff_m: float = DEFAULT_STANDOFF_M,
+        scene_params: SceneParams | None = None,
+        verify_params: VerifyParams | None = None,
     ) -> None:
         if default_policy not in policies:
             raise ValueError(f"default policy {default_policy!r} is not among {sorted(policies)}")
         self.policies = dict(policies)
         self.default_policy = default_policy
         self.standoff_m = standoff_m
+        self.scene_params = scene_params or SceneParams()
+        self.verify_params = verify_params or VerifyParams()
 
     def predict(
         self,
@@ -109,17 +132,31 @@ class Predictor:
 
         grasps: list[GraspResult] = []
         num_points = 0
+        scene: Scene | None = None
         if len(cloud) > 0:
             start = time.perf_counter()
+            scene = build_scene(cloud, self.scene_params)
+            timings["scene"] = _ms(start)
+            warnings.extend(scene.warnings)
+            start = time.perf_counter()
             if isinstance(policy, RequestAwarePolicy):
-                result = policy.candidates_for_request(cloud, params, timings)
+                result = policy.candidates_for_request(cloud, params, timings, scene=scene)
             else:
-                result = policy.candidates(cloud, timings)
+                result = policy.candidates(cloud, timings, scene=scene)
             timings.setdefault("inference", _ms(start))
             num_points = int(result.num_points)
             warnings.extend(getattr(result, "warnings", ()) or ())
             start = time.perf_counter()
-            grasps = self._postprocess(cloud, result, params, warnings)
+            cup_radius = params.cup_radius_m or getattr(policy, "cup_radius_m", None)
+            verified = verify_candidates(
+                cloud, scene, np.asarray(result.indices), np.asarray(result.scores),
+                getattr(result, "normals_cam", None),
+                float(cup_radius or DEFAULT_CUP_RADIUS_M), self.verify_params,
+            )
+            warnings.extend(verified.warnings)
+            timings["verify"] = _ms(start)
+            start = time.perf_counter()
+            grasps = self._postprocess(cloud, verified, params, warnings)
             timings["postprocess"] = _ms(start)
         timings.setdefault("inference", 0.0)
         timings.setdefault("postprocess", 0.0)
@@ -136,20 +173,16 @@ class Predictor:
         )
 
     def _postprocess(
-        self, cloud: Cloud, result: object, params: PredictParams, warnings: list[str]
+        self, cloud: Cloud, verified: VerifiedCandidates, params: PredictParams,
+        warnings: list[str],
     ) -> list[GraspResult]:
-        indices = np.asarray(result.indices, dtype=np.int64)  # type: ignore[attr-defined]
-        scores = np.clip(np.asarray(result.scores, dtype=np.float64), 0.0, 1.0)  # type: ignore[attr-defined]
-        if len(indices) == 0:
+        if len(verified) == 0:
             warnings.append(WARN_NO_GRASPS)
             return []
-        normals_cam = getattr(result, "normals_cam", None)
-        if normals_cam is not None:
-            normals = transform_directions(cloud.T_base_cam, np.asarray(normals_cam, np.float64))
-        else:
-            normals = cloud.normals_base[indices].astype(np.float64)
+        scores = np.clip(verified.scores, 0.0, 1.0)
+        normals = transform_directions(cloud.T_base_cam, verified.normals_cam)
         normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
-        positions = cloud.points_base_m[indices].astype(np.float64)
+        positions = transform_points(cloud.T_base_cam, verified.positions_cam_m)
         approaches = -normals
         order = rank_grasps(
             positions, approaches, scores,
@@ -158,10 +191,14 @@ class Predictor:
             exclude=params.exclude,
             max_approach_angle_deg=params.max_approach_angle_deg,
             approach_axis=params.approach_axis_base,
+            groups=verified.instance,
+            group_decay=INSTANCE_SPREAD_DECAY,
         )
         if len(order) == 0:
             warnings.append(WARN_ALL_FILTERED)
             return []
+        if scores[order[0]] < LOW_CONFIDENCE_SCORE:
+            warnings.append(low_confidence_warning(float(scores[order[0]])))
         quaternions = grasp_quaternions(approaches[order])
         pregrasp = pregrasp_position(positions[order], approaches[order], self.standoff_m)
         return [
@@ -172,8 +209,12 @@ class Predictor:
                 approach=approaches[i],
                 normal=normals[i],
                 quaternion_xyzw=quaternions[rank],
-                pixel_uv=cloud.pixels_uv[indices[i]].astype(np.float64),
+                pixel_uv=verified.pixels_uv[i].astype(np.float64),
                 pregrasp_position_m=pregrasp[rank],
+                instance=int(verified.instance[i]),
+                seal=float(verified.seal[i]),
+                wrench=float(verified.wrench[i]),
+                prior=float(verified.prior[i]),
             )
             for rank, i in enumerate(order.tolist())
         ]

@@ -278,6 +278,12 @@ class Grasp(_Response):
     pregrasp_position: list[float] | None = Field(
         default=None, description="A point back along the approach, clear of the surface."
     )
+    instance: int | None = Field(
+        default=None,
+        description="The object instance (of the service's scene model) the grasp is on; "
+        "the fallback order alternates between instances, so a later grasp may score "
+        "higher than an earlier one on an object already tried.",
+    )
 
 
 class ModelRef(_Response):

@@ -7,6 +7,7 @@ a validated ``PredictRequest`` into these, and a ``Prediction`` back into a resp
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -52,6 +53,12 @@ class GraspResult:
     quaternion_xyzw: np.ndarray  # (4,) unit
     pixel_uv: np.ndarray  # (2,)
     pregrasp_position_m: np.ndarray  # (3,)
+    #: Scene-model instance the grasp is on (-1: none); the verified seal and wrench on
+    #: the observed surface; the policy's own score before verification.
+    instance: int = -1
+    seal: float = float("nan")
+    wrench: float = float("nan")
+    prior: float = float("nan")
 
 
 @dataclass(frozen=True)
@@ -70,3 +77,5 @@ class Prediction:
     num_points: int
     timings_ms: dict[str, float] = field(default_factory=dict)
     warnings: list[str] = field(default_factory=list)
+    #: The frame's scene model (``service.scene.Scene``), when one was built.
+    scene: Any = None

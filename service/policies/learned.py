@@ -9,11 +9,12 @@ twice), are the candidates; each keeps the classifier's score. The approach of a
 candidate is its inverted surface normal, which the grasp-pose stage turns into a
 tool frame.
 
-The network was trained in a base frame whose +z points up. When a request gives no
-``camera_to_base`` the cloud is in the camera frame, so the policy finds "up" as the
-analytic policy does (the normal of the dominant support plane, oriented toward the
-camera; else the camera's -y), rotates the network input so that up is +z, and says so
-in a warning. The rotation changes what the network sees, not which points it returns.
+The network's input is drawn from the scene model's region of interest (its object
+instances; the whole cloud when it found none), so walls, a tote's rim and background
+never reach it. The network was trained in a base frame whose +z points up. When a
+request gives no ``camera_to_base`` the cloud is in the camera frame, so the policy
+rotates the network input so that the scene model's up is +z. The rotation changes
+what the network sees, not which points it returns.
 """
 
 from __future__ import annotations
@@ -25,12 +26,11 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from service.geometry.normals import plane_fit_normals
-from service.geometry.plane import camera_facing_plane
 from service.geometry.preprocess import Cloud, PreprocessParams, sample_network_input
 from service.geometry.sampling import fps_with_padding
 from service.inference.manifest import ModelBundle
 from service.policies import PolicyCandidates
-from service.policies.analytic import WARN_UP_FROM_CAMERA, WARN_UP_FROM_PLANE
+from service.scene import Scene, build_scene
 from service.types import ModelIdentity
 
 logger = logging.getLogger(__name__)
@@ -49,15 +49,9 @@ NORMALS_DEFERRED = "view"
 #: 8k-35k point clouds and 1-4k samples.
 FPS_BUCKET_TREE_HEIGHT = 5
 
-#: Support-plane search of camera-frame requests (as the analytic policy's defaults).
-SUPPORT_DISTANCE_M = 0.006
-SUPPORT_MIN_FRACTION = 0.1
-SUPPORT_RANSAC_ITERATIONS = 200
-#: Fixed RANSAC seed: the same frame always gives the same answer.
-SUPPORT_RANSAC_SEED = 0
-#: The camera's "up" when no support plane is found: image up, -y of the optical frame.
-CAMERA_UP = np.array([0.0, -1.0, 0.0])
 _BASE_UP = np.array([0.0, 0.0, 1.0])
+#: Below this many points on object instances the network sees the whole cloud.
+MIN_ROI_POINTS = 32
 
 
 def rotation_taking(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -78,21 +72,6 @@ def rotation_taking(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     cross = np.array([[0.0, -axis[2], axis[1]], [axis[2], 0.0, -axis[0]],
                       [-axis[1], axis[0], 0.0]])
     return np.eye(3) + sin * cross + (1.0 - cos) * (cross @ cross)
-
-
-def camera_up(points_cam_m: np.ndarray) -> tuple[np.ndarray, str]:
-    """Up (3,) in the camera frame for a cloud with no extrinsics, and the warning to give.
-
-    The dominant plane's normal oriented toward the camera (a table or bin floor seen
-    from above), else the camera's -y.
-    """
-    rng = np.random.default_rng(SUPPORT_RANSAC_SEED)
-    plane = camera_facing_plane(points_cam_m, SUPPORT_DISTANCE_M, rng,
-                                iterations=SUPPORT_RANSAC_ITERATIONS,
-                                min_inlier_fraction=SUPPORT_MIN_FRACTION)
-    if plane is None:
-        return CAMERA_UP.copy(), WARN_UP_FROM_CAMERA
-    return plane.normal / np.linalg.norm(plane.normal), WARN_UP_FROM_PLANE
 
 
 def unique_best(indices: np.ndarray, scores: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -193,10 +172,16 @@ class LearnedPolicy:
             logger.warning("fpsample is not installed: farthest point sampling uses the plain "
                            "loop, several times slower on large clouds")
 
-    def _input_rows(self, cloud: Cloud) -> np.ndarray:
+    def _input_rows(self, cloud: Cloud, scene: Scene) -> np.ndarray:
+        pool = np.flatnonzero(scene.instance_labels >= 0)
+        if len(pool) < MIN_ROI_POINTS:
+            pool = np.arange(len(cloud))
+        sub = cloud if len(pool) == len(cloud) else cloud.select(pool)
         if self.fast_path.bucket_fps:
-            return fast_fps_order(cloud.points_cam_m, self.num_points)
-        return sample_network_input(cloud, self.num_points)
+            order = fast_fps_order(sub.points_cam_m, self.num_points)
+        else:
+            order = sample_network_input(sub, self.num_points)
+        return pool[order]
 
     def _input_normals_cam(self, cloud: Cloud, rows: np.ndarray) -> np.ndarray:
         """(len(rows), 3) float32 camera-frame normals at ``rows`` of ``cloud``."""
@@ -208,7 +193,10 @@ class LearnedPolicy:
                                        params.normal_radius_m, params.normal_max_nn)
         return normals[inverse.reshape(-1)]
 
-    def candidates(self, cloud: Cloud, timings: dict[str, float] | None = None) -> PolicyCandidates:
+    def candidates(
+        self, cloud: Cloud, timings: dict[str, float] | None = None, *,
+        scene: Scene | None = None,
+    ) -> PolicyCandidates:
         """Run the network on ``cloud`` (any size) and return its deduplicated picks.
 
         ``indices`` are unique rows of ``cloud``, best first, with ``scores`` in [0, 1];
@@ -217,14 +205,15 @@ class LearnedPolicy:
 
         ``timings``, when given, receives "sample" (FPS of the network input) and
         "inference" (onnxruntime) in milliseconds, and the lazy normal fit is added to
-        "normals".
+        "normals". ``scene`` is the frame's scene model (built here when not given).
         """
         timings = timings if timings is not None else {}
         if len(cloud) == 0:
             empty = np.empty(0, dtype=np.int64)
             return PolicyCandidates(empty, np.empty(0, dtype=np.float32), 0)
+        scene = scene if scene is not None else build_scene(cloud)
         start = time.perf_counter()
-        input_rows = self._input_rows(cloud)
+        input_rows = self._input_rows(cloud, scene)
         timings["sample"] = (time.perf_counter() - start) * 1e3
 
         start = time.perf_counter()
@@ -232,15 +221,8 @@ class LearnedPolicy:
         timings["normals"] = timings.get("normals", 0.0) + (time.perf_counter() - start) * 1e3
 
         start = time.perf_counter()
-        warnings: tuple[str, ...] = ()
         if cloud.frame == "camera":
-            if cloud.support_normal_cam is not None:
-                # The preprocessing removed the support: its normal is up.
-                up, warning = cloud.support_normal_cam.astype(np.float64), WARN_UP_FROM_PLANE
-            else:
-                up, warning = camera_up(cloud.points_cam_m)
-            R_net_cam = rotation_taking(up, _BASE_UP).astype(np.float32)
-            warnings = (warning,)
+            R_net_cam = rotation_taking(scene.up_cam, _BASE_UP).astype(np.float32)
         else:
             R_net_cam = cloud.T_base_cam[:3, :3].astype(np.float32)
         points_m = (cloud.points_base_m[input_rows] if cloud.frame == "base"
@@ -249,10 +231,15 @@ class LearnedPolicy:
         output = self.bundle.session.run(points_m, normals)
         timings["inference"] = (time.perf_counter() - start) * 1e3
 
+        # The sampler's picks, then every other input point with the classifier's score:
+        # verification takes the best of them per object, and the one nearest each
+        # object's centre of mass.
         picked = np.asarray(output.sample_indices, dtype=np.int64)
-        rows, scores = unique_best(input_rows[picked], np.clip(output.sample_scores, 0.0, 1.0))
+        rows, scores = unique_best(
+            np.concatenate([input_rows[picked], input_rows]),
+            np.clip(np.concatenate([output.sample_scores, output.point_scores]), 0.0, 1.0))
         # Normal of each candidate: the one it was given to the network with.
         distinct_rows, first_position = np.unique(input_rows, return_index=True)
         candidate_normals = normals_cam[first_position[np.searchsorted(distinct_rows, rows)]]
         return PolicyCandidates(rows, scores, int(distinct_rows.size),
-                                normals_cam=candidate_normals, warnings=warnings)
+                                normals_cam=candidate_normals)

@@ -63,6 +63,32 @@ def separated_order(
     return np.asarray(kept, dtype=np.int64)
 
 
+def spread_order(
+    scores: np.ndarray, order: np.ndarray, groups: np.ndarray, decay: float
+) -> np.ndarray:
+    """Re-walk ``order`` so that the fallback list alternates between groups (object
+    instances): each pick's score is scaled by ``decay`` ** (picks already taken from its
+    group); the highest scaled score goes next. Group -1 is a group of its own per item.
+    Returns a permutation of ``order``."""
+    order = np.asarray(order, dtype=np.int64)
+    if len(order) <= 1 or decay >= 1.0:
+        return order
+    g = np.asarray(groups, dtype=np.int64)[order]
+    g = np.where(g < 0, -1 - np.arange(len(order)), g)
+    _, g = np.unique(g, return_inverse=True)
+    base = np.asarray(scores, dtype=np.float64)[order]
+    used = np.zeros(int(g.max()) + 1, dtype=np.int64)
+    taken = np.zeros(len(order), dtype=bool)
+    out = np.empty(len(order), dtype=np.int64)
+    for k in range(len(order)):
+        eff = np.where(taken, -np.inf, base * decay ** used[g])
+        j = int(np.argmax(eff))  # first maximum: ties keep the input order
+        out[k] = order[j]
+        taken[j] = True
+        used[g[j]] += 1
+    return out
+
+
 def rank_grasps(
     positions_m: np.ndarray,
     approaches: np.ndarray,
@@ -73,12 +99,16 @@ def rank_grasps(
     exclude: Sequence[ExcludeSphere] = (),
     max_approach_angle_deg: float | None = None,
     approach_axis: np.ndarray | None = None,
+    groups: np.ndarray | None = None,
+    group_decay: float = 1.0,
 ) -> np.ndarray:
     """Indices (<= top_k,) int64 of the returned grasps, best first.
 
     Candidates inside an ``exclude`` sphere or outside the approach cone are dropped;
     the rest are sorted by score (descending; ties keep the input order) and thinned
-    so that no two returned grasps are closer than ``min_separation_m``.
+    so that no two returned grasps are closer than ``min_separation_m``. With ``groups``
+    (N,) (the object instance of each candidate) the order is spread across them by
+    ``spread_order`` with ``group_decay``.
     """
     scores = np.asarray(scores, dtype=np.float64).reshape(-1)
     keep = np.isfinite(scores)
@@ -88,6 +118,8 @@ def rank_grasps(
         keep &= approach_cone_mask(approaches, max_approach_angle_deg, approach_axis)
     candidates = np.flatnonzero(keep)
     order = candidates[np.argsort(-scores[candidates], kind="stable")]
+    if groups is not None:
+        order = spread_order(scores, order, groups, group_decay)
     if min_separation_m is None or min_separation_m <= 0:
         return order[:top_k].astype(np.int64)
     return separated_order(positions_m, order, min_separation_m, top_k)

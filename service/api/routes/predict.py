@@ -121,6 +121,7 @@ def to_response(prediction: Prediction, request_id: str,
             quaternion=np.asarray(g.quaternion_xyzw, float).tolist(),
             pixel=np.asarray(g.pixel_uv, float).tolist(),
             pregrasp_position=np.asarray(g.pregrasp_position_m, float).tolist(),
+            instance=g.instance if g.instance >= 0 else None,
         )
         for g in prediction.grasps
     ]

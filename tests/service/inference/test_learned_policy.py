@@ -10,15 +10,15 @@ from service.geometry.preprocess import preprocess
 from service.geometry.sampling import farthest_point_sampling
 from service.geometry.synthetic import box_and_cylinder_scene, look_at, render_depth
 from service.inference.manifest import load_bundle
-from service.policies.analytic import WARN_UP_FROM_PLANE
 from service.policies.learned import (
     FastPath,
     LearnedPolicy,
-    camera_up,
     fast_fps_order,
     rotation_taking,
     unique_best,
 )
+from service.scene import build_scene
+from service.scene.model import WARN_UP_FROM_PLANE
 
 SMALL_POINTS = 256
 #: A VGA camera 60 cm above the table, looking down at the test scene.
@@ -55,7 +55,8 @@ def test_candidates_are_unique_rows_of_the_cloud_best_first(policy, scene_cloud)
     result = policy.candidates(scene_cloud, timings)
     assert len(scene_cloud) > SMALL_POINTS
     assert result.num_points == SMALL_POINTS
-    assert 0 < result.indices.size <= policy.bundle.manifest.num_samples
+    # The sampler's picks and every other input point, each once.
+    assert policy.bundle.manifest.num_samples < result.indices.size <= SMALL_POINTS
     assert np.unique(result.indices).size == result.indices.size
     assert np.all((result.indices >= 0) & (result.indices < len(scene_cloud)))
     assert np.all(np.diff(result.scores) <= 0)
@@ -76,10 +77,13 @@ def test_fast_path_gives_the_network_what_the_full_pipeline_would(policy):
     fast = preprocess(depth_m, INTRINSICS, T_base_cam, policy.preprocess_params)
     assert policy.preprocess_params.normal_method == "view"
     np.testing.assert_array_equal(full.points_cam_m, fast.points_cam_m)
-    rows = fast_fps_order(full.points_cam_m, SMALL_POINTS)
+    scene = build_scene(fast)
+    pool = np.flatnonzero(scene.instance_labels >= 0)
+    rows = pool[fast_fps_order(full.points_cam_m[pool], SMALL_POINTS)]
     out = policy.bundle.session.run(full.points_base_m[rows], full.normals_base[rows])
-    want_rows, want_scores = unique_best(rows[out.sample_indices], out.sample_scores)
-    got = policy.candidates(fast)
+    want_rows, want_scores = unique_best(np.r_[rows[out.sample_indices], rows],
+                                         np.r_[out.sample_scores, out.point_scores])
+    got = policy.candidates(fast, scene=scene)
     np.testing.assert_array_equal(np.sort(got.indices), np.sort(want_rows))
     np.testing.assert_allclose(np.sort(got.scores), np.sort(want_scores), atol=1e-4)
     angles = np.degrees(np.arccos(np.clip(
@@ -142,13 +146,12 @@ def test_camera_frame_cloud_is_turned_upright_before_the_network(policy, bundle_
     depth_m = render_depth(box_and_cylinder_scene(), INTRINSICS, T_base_cam)
     in_camera = preprocess(depth_m, INTRINSICS, np.eye(4), policy.preprocess_params)
     in_base = preprocess(depth_m, INTRINSICS, T_base_cam, policy.preprocess_params)
-    up, warning = camera_up(in_camera.points_cam_m)
+    scene = build_scene(in_camera)
     true_up = T_base_cam[:3, :3].T @ np.array([0.0, 0.0, 1.0])
-    assert warning == WARN_UP_FROM_PLANE
-    assert np.degrees(np.arccos(np.clip(up @ true_up, -1, 1))) < 2.0
-    from_camera = policy.candidates(in_camera)
+    assert WARN_UP_FROM_PLANE in scene.warnings
+    assert np.degrees(np.arccos(np.clip(scene.up_cam @ true_up, -1, 1))) < 2.0
+    from_camera = policy.candidates(in_camera, scene=scene)
     from_base = policy.candidates(in_base)
-    assert from_camera.warnings == (WARN_UP_FROM_PLANE,) and from_base.warnings == ()
     # The same points, up to the heading about +z (which training augments away)
     # and the plane fit's small tilt: most of the picks agree.
     shared = np.intersect1d(from_camera.indices, from_base.indices).size

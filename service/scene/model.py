@@ -1,0 +1,616 @@
+"""The scene model: support, "up", region of interest and object instances of one frame.
+
+One pure function, ``build_scene(cloud, params)``, computed once per request by the
+predictor and handed unchanged to whichever policy runs, to candidate verification and
+to the evaluation. It works on a strided copy of the depth image (the "grid"), where
+neighbours are known from the image structure, so no KD-tree over the cloud is needed:
+
+1. Grid points and normals: every ``stride``-th reading, back-projected; normals by
+   central differences, invalid across depth discontinuities.
+2. Support: RANSAC over the grid points. Hypotheses are planes facing the camera with
+   almost nothing below them; with ``camera_to_base`` known they must be within
+   ``support_max_tilt_deg`` of base +z and the largest wins; without it, among the
+   planes holding at least half of the largest one's points, the one whose normal points
+   most toward image-up wins (a table seen obliquely beats the wall behind it).
+3. Up: base +z when extrinsics are given (with a warning when the support's normal
+   disagrees by more than ``up_disagreement_deg``); else the support's normal; else the
+   camera's -y. Both fallbacks say so in a warning.
+4. Region of interest: points between ``min_height_m`` and ``max_height_m`` above the
+   support, whose foot on the support lies inside the support's observed extent (the
+   convex hull of its inliers, shrunk by ``extent_margin_m``): walls, background, a tote
+   rim and things hanging over the scene are not candidates.
+5. Instances: 4-connected components of the ROI grid, linked where two neighbours are
+   close in 3-D and their normals do not meet at a concave crease (two objects touching,
+   an object against a wall) -- convex edges, such as a box's, keep one object whole.
+6. Per instance: its cloud rows, an estimated centre of mass (the visible surface
+   extruded down to the support, on a grid in the support plane), its extent, and
+   whether the image border cuts it.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+from scipy.spatial import ConvexHull, QhullError
+
+from service.geometry.camera import pixel_rays
+from service.geometry.plane import Plane, fit_plane_lstsq
+from service.geometry.preprocess import Cloud
+from service.geometry.transform import transform_points
+
+WARN_UP_FROM_PLANE = (
+    "camera_to_base not given: answering in the camera frame, with gravity taken "
+    "against the normal of the dominant support plane"
+)
+WARN_UP_FROM_CAMERA = (
+    "camera_to_base not given and no dominant support plane found: answering in the "
+    "camera frame, with gravity assumed along the camera's +y (image down)"
+)
+WARN_NO_SUPPORT = (
+    "no support plane (table or bin floor) in view: every surface is a candidate and "
+    "centres of mass are estimated from what is visible"
+)
+WARN_NOTHING_ON_SUPPORT = (
+    "nothing stands on the support plane within the height band: the plane itself is "
+    "taken as the object"
+)
+
+_CAMERA_UP = np.array([0.0, -1.0, 0.0])
+#: Grazing-angle cap of the link reach: up to 1 / 0.25 = 4 times the straight-on reach.
+MIN_SLANT_COS = 0.25
+_BASE_UP = np.array([0.0, 0.0, 1.0])
+
+
+@dataclass(frozen=True)
+class SceneParams:
+    """Knobs of the scene model; metres and degrees."""
+
+    #: Grid spacing in pixels at 640 columns; scaled with the image width.
+    stride_px_at_640: int = 4
+    support_distance_m: float = 0.006
+    support_max_tilt_deg: float = 30.0
+    support_min_fraction: float = 0.08
+    #: A plane with more than this fraction of the frame beneath it is not a support.
+    support_max_below_fraction: float = 0.05
+    ransac_iterations: int = 256
+    ransac_subsample: int = 3000
+    #: Without extrinsics, planes with at least this share of the best one's inliers
+    #: compete on how much their normal points toward image-up.
+    support_compete_fraction: float = 0.5
+    up_disagreement_deg: float = 20.0
+    #: Height band of the region of interest above the support.
+    min_height_m: float = 0.008
+    max_height_m: float = 0.35
+    #: A point's foot must lie this far inside the support's observed extent.
+    extent_margin_m: float = 0.03
+    #: Neighbours are linked when closer than this many grid spacings (or the floor).
+    link_spacings: float = 2.5
+    link_min_m: float = 0.01
+    #: A crease concave by more than this angle separates two segments.
+    concave_tolerance_deg: float = 12.0
+    #: Depth jump between central-difference neighbours that invalidates a normal.
+    discontinuity_m: float = 0.015
+    #: Bin walls: steep planes (more than ``wall_min_tilt_deg`` from up) holding at least
+    #: ``wall_min_fraction`` of the valid cells, rising at least ``wall_min_rise_m`` from
+    #: near the support over at least ``wall_min_span_m``; their points and everything
+    #: behind them (seen from the camera) are not candidates. Up to ``max_walls``.
+    wall_min_tilt_deg: float = 50.0
+    wall_min_fraction: float = 0.02
+    wall_min_rise_m: float = 0.05
+    wall_min_span_m: float = 0.15
+    wall_distance_m: float = 0.012
+    max_walls: int = 4
+    #: Neighbours whose normals are unknown (next to a hole or an edge) are linked only
+    #: when closer than this many grid spacings.
+    link_spacings_unknown: float = 1.5
+    #: An instance with a cell this close to the image border (share of the image size)
+    #: is cut by it.
+    border_band_fraction: float = 0.03
+    #: Pieces of a border-cut thing: instances closer than this to it in 3-D.
+    cut_link_m: float = 0.02
+    #: Components with fewer grid cells are noise, not objects.
+    min_instance_cells: int = 20
+    #: Cell of the support-plane raster used for the extruded centre of mass.
+    com_cell_m: float = 0.005
+    ransac_seed: int = 0
+
+
+@dataclass(frozen=True)
+class Instance:
+    """One object of the scene (class-agnostic).
+
+    ``rows`` (K,) int64 rows of the cloud; ``com_cam_m`` / ``com_base_m`` (3,) float64
+    estimated centre of mass; ``extent_m`` (3,) float64 width and depth on the support
+    and height above it; ``cut_by_border``: the image border crops it; ``num_cells``
+    grid cells it covers; ``hole_fraction``: share of its outline next to missing depth.
+    """
+
+    id: int
+    rows: np.ndarray
+    com_cam_m: np.ndarray
+    com_base_m: np.ndarray
+    extent_m: np.ndarray
+    cut_by_border: bool
+    num_cells: int
+    hole_fraction: float
+
+
+@dataclass(frozen=True)
+class Scene:
+    """What ``build_scene`` found in one frame. Per-row arrays are over the cloud's rows.
+
+    ``up_cam`` (3,) unit, camera frame, against gravity; ``up_source`` "extrinsics",
+    "support" or "camera"; ``support`` the support plane in the camera frame (normal
+    along up) or None; ``height_m`` (N,) float32 height above the support (NaN without
+    one); ``roi`` (N,) bool; ``instance_labels`` (N,) int64 (-1: not on an object);
+    ``instances``; ``grid_labels`` (h, w) int64 instance of each grid cell (-1 none) with
+    ``grid_stride`` its pixel spacing; ``obstacles_cam_m`` (M, 3) float32 every grid
+    point, for collision checks; ``warnings``.
+    """
+
+    up_cam: np.ndarray
+    up_source: str
+    support: Plane | None
+    height_m: np.ndarray
+    roi: np.ndarray
+    instance_labels: np.ndarray
+    instances: tuple[Instance, ...]
+    grid_labels: np.ndarray
+    grid_stride: int
+    obstacles_cam_m: np.ndarray
+    warnings: tuple[str, ...]
+
+    @property
+    def gravity_cam(self) -> np.ndarray:
+        return -self.up_cam
+
+    def instance_at_pixels(self, pixels_uv: np.ndarray) -> np.ndarray:
+        """(M,) int64 instance id at each pixel (M, 2): that of the nearest of the four
+        surrounding grid cells that has one (-1: none), so a pixel on an object's rim
+        is not given the background just past it."""
+        uv = np.asarray(pixels_uv, dtype=np.float64).reshape(-1, 2)
+        h, w = self.grid_labels.shape
+        ok = np.all(np.isfinite(uv), axis=1)
+        g = np.where(ok[:, None], uv, 0.0) / self.grid_stride
+        best = np.full(len(uv), -1, dtype=np.int64)
+        best_d = np.full(len(uv), np.inf)
+        for cu in (np.floor(g[:, 0]), np.ceil(g[:, 0])):
+            for cv in (np.floor(g[:, 1]), np.ceil(g[:, 1])):
+                col = np.clip(cu, 0, w - 1).astype(np.int64)
+                row = np.clip(cv, 0, h - 1).astype(np.int64)
+                lab = self.grid_labels[row, col]
+                d = (cu - g[:, 0]) ** 2 + (cv - g[:, 1]) ** 2
+                take = ok & (lab >= 0) & (d < best_d)
+                best[take], best_d[take] = lab[take], d[take]
+        return best
+
+
+@dataclass(frozen=True)
+class _Grid:
+    points: np.ndarray  # (h, w, 3) float64, NaN where no reading
+    valid: np.ndarray  # (h, w) bool
+    normals: np.ndarray  # (h, w, 3) float64 toward the camera, 0 where invalid
+    normal_ok: np.ndarray  # (h, w) bool
+    stride: int
+
+
+def grid_stride(width: int, params: SceneParams) -> int:
+    return max(1, int(round(params.stride_px_at_640 * width / 640.0)))
+
+
+def _grid(cloud: Cloud, params: SceneParams) -> _Grid:
+    assert cloud.depth_m is not None and cloud.intrinsics is not None
+    s = grid_stride(cloud.intrinsics.width, params)
+    depth = np.asarray(cloud.depth_m, dtype=np.float64)[::s, ::s]
+    valid = (np.asarray(cloud.valid_mask)[::s, ::s] if cloud.valid_mask is not None
+             else np.isfinite(depth) & (depth > 0))
+    z = np.where(valid, depth, np.nan)
+    points = pixel_rays(cloud.intrinsics)[::s, ::s].astype(np.float64) * z[..., None]
+    pad = np.pad(points, ((1, 1), (1, 1), (0, 0)), constant_values=np.nan)
+    zpad = np.pad(z, 1, constant_values=np.nan)
+    dx = pad[1:-1, 2:] - pad[1:-1, :-2]
+    dy = pad[2:, 1:-1] - pad[:-2, 1:-1]
+    normals = np.cross(dx, dy)
+    with np.errstate(invalid="ignore"):
+        ok = np.all(np.isfinite(normals), axis=-1)
+        for nz in (zpad[1:-1, 2:], zpad[1:-1, :-2], zpad[2:, 1:-1], zpad[:-2, 1:-1]):
+            ok &= np.abs(nz - z) <= params.discontinuity_m
+    norm = np.linalg.norm(np.where(ok[..., None], normals, 0.0), axis=-1)
+    ok &= norm > 0
+    normals = np.where(ok[..., None], normals / np.where(norm > 0, norm, 1.0)[..., None], 0.0)
+    flip = np.einsum("hwi,hwi->hw", normals, np.nan_to_num(points)) > 0
+    normals[flip] *= -1
+    return _Grid(points, valid, normals, ok, s)
+
+
+def _find_support(
+    points: np.ndarray, up_cam: np.ndarray | None, params: SceneParams
+) -> Plane | None:
+    """Support plane of camera-frame points (N, 3) (see the module docstring), its
+    normal oriented toward the camera, or None."""
+    num = len(points)
+    if num < 3:
+        return None
+    rng = np.random.default_rng(params.ransac_seed)
+    sub = points if num <= params.ransac_subsample else points[
+        rng.choice(num, params.ransac_subsample, replace=False)]
+    triples = sub[rng.integers(0, len(sub), size=(params.ransac_iterations, 3))]
+    normals = np.cross(triples[:, 1] - triples[:, 0], triples[:, 2] - triples[:, 0])
+    norm = np.linalg.norm(normals, axis=1)
+    ok = norm > 1e-12
+    if not np.any(ok):
+        return None
+    normals = normals[ok] / norm[ok, None]
+    offsets = -np.einsum("ij,ij->i", normals, triples[ok, 0])
+    # Toward the camera at the origin: n . 0 + d > 0.
+    sign = np.where(offsets < 0, -1.0, 1.0)
+    normals, offsets = normals * sign[:, None], offsets * sign
+    dist = np.einsum("ij,kj->ik", sub, normals) + offsets
+    tau = params.support_distance_m
+    counts = (np.abs(dist) <= tau).sum(axis=0)
+    below = (dist < -3.0 * tau).mean(axis=0)
+    eligible = (below <= params.support_max_below_fraction) & (
+        counts >= params.support_min_fraction * len(sub))
+    if up_cam is not None:
+        cos_tilt = normals @ up_cam
+        eligible &= cos_tilt >= math.cos(math.radians(params.support_max_tilt_deg))
+    if not np.any(eligible):
+        return None
+    cand = np.flatnonzero(eligible)
+    if up_cam is None:
+        strong = cand[counts[cand] >= params.support_compete_fraction * counts[cand].max()]
+        # Ties of image-up alignment (within ~3 degrees) go to the larger plane.
+        align = np.round(normals[strong] @ _CAMERA_UP, 1)
+        best = int(strong[np.lexsort((-counts[strong], -align))[0]])
+    else:
+        best = int(cand[np.argmax(counts[cand])])
+    inliers = np.abs(points @ normals[best] + offsets[best]) <= tau
+    if inliers.sum() < 3:
+        return None
+    normal, offset = fit_plane_lstsq(points[inliers])
+    if offset < 0:
+        normal, offset = -normal, -offset
+    inliers = np.abs(points @ normal + offset) <= tau
+    return Plane(normal=normal, offset=float(offset), inliers=inliers)
+
+
+def _plane_basis(up: np.ndarray) -> np.ndarray:
+    """(3, 3) rows e1, e2, up: an orthonormal frame with the last axis along ``up``."""
+    ref = np.array([1.0, 0.0, 0.0]) if abs(up[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    e1 = ref - (ref @ up) * up
+    e1 /= np.linalg.norm(e1)
+    return np.stack([e1, np.cross(up, e1), up])
+
+
+class _Extent:
+    """The support's observed extent: the convex hull of its inliers in plane coords."""
+
+    def __init__(self, inliers_2d: np.ndarray, margin_m: float) -> None:
+        self.equations: np.ndarray | None = None
+        self.margin_m = margin_m
+        if len(inliers_2d) >= 3:
+            try:
+                self.equations = ConvexHull(inliers_2d).equations
+            except QhullError:
+                self.equations = None
+
+    def contains(self, points_2d: np.ndarray) -> np.ndarray:
+        if self.equations is None:
+            return np.ones(len(points_2d), dtype=bool)
+        dist = points_2d @ self.equations[:, :2].T + self.equations[:, 2]
+        return np.all(dist <= -self.margin_m, axis=1)
+
+
+def _walls(
+    points: np.ndarray, heights: np.ndarray, up: np.ndarray, num_valid: int,
+    support_points: np.ndarray, params: SceneParams, rng: np.random.Generator,
+) -> list[tuple[np.ndarray, float]]:
+    """Bin walls among ROI points (M, 3) with their heights (M,): up to ``max_walls``
+    (unit normal toward the camera, offset) pairs (see ``SceneParams``). A wall has the
+    support (``support_points``, its inliers) in front of it: a box's side face, with
+    table behind it too, is not one."""
+    walls: list[tuple[np.ndarray, float]] = []
+    active = np.ones(len(points), dtype=bool)
+    max_cos = math.cos(math.radians(params.wall_min_tilt_deg))
+    for _ in range(params.max_walls):
+        pool = np.flatnonzero(active)
+        if len(pool) < max(3, params.wall_min_fraction * num_valid):
+            break
+        sub = pool if len(pool) <= params.ransac_subsample else rng.choice(
+            pool, params.ransac_subsample, replace=False)
+        tri = points[sub[rng.integers(0, len(sub), size=(params.ransac_iterations, 3))]]
+        n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+        norm = np.linalg.norm(n, axis=1)
+        ok = norm > 1e-12
+        n = n[ok] / norm[ok, None]
+        d = -np.einsum("ij,ij->i", n, tri[ok, 0])
+        steep = np.abs(n @ up) <= max_cos
+        if not np.any(steep):
+            break
+        n, d = n[steep], d[steep]
+        counts = (np.abs(points[sub] @ n.T + d) <= params.wall_distance_m).sum(axis=0)
+        best = int(np.argmax(counts))
+        inl = active & (np.abs(points @ n[best] + d[best]) <= params.wall_distance_m)
+        if inl.sum() < params.wall_min_fraction * num_valid:
+            break
+        normal, offset = fit_plane_lstsq(points[inl])
+        if offset < 0:
+            normal, offset = -normal, -offset
+        inl = active & (np.abs(points @ normal + offset) <= params.wall_distance_m)
+        h = heights[inl]
+        basis = _plane_basis(up)
+        along = points[inl] @ np.cross(up, normal)
+        if (len(h) and h.min() <= 2 * params.min_height_m + params.wall_distance_m
+                and np.ptp(h) >= params.wall_min_rise_m
+                and np.ptp(along) >= params.wall_min_span_m
+                and abs(float(normal @ basis[2])) <= max_cos
+                and np.mean(support_points @ normal + offset < -params.wall_distance_m)
+                <= params.support_max_below_fraction):
+            walls.append((normal, float(offset)))
+        # Either way these points are not tried again.
+        active &= ~inl
+    return walls
+
+
+def _components(grid: _Grid, roi: np.ndarray, params: SceneParams, focal: float) -> np.ndarray:
+    """(h, w) int64 component label of each ROI cell, -1 elsewhere."""
+    h, w = roi.shape
+    ids = np.arange(h * w).reshape(h, w)
+    z = grid.points[..., 2]
+    link = np.maximum(params.link_min_m, params.link_spacings * z * grid.stride / focal)
+    sin_tol = math.sin(math.radians(params.concave_tolerance_deg))
+    with np.errstate(invalid="ignore"):
+        view = -grid.points / np.linalg.norm(grid.points, axis=-1, keepdims=True)
+        slant = np.abs(np.einsum("hwi,hwi->hw", np.nan_to_num(view), grid.normals))
+    rows, cols = [], []
+    for a, b in (((slice(None), slice(None, -1)), (slice(None), slice(1, None))),
+                 ((slice(None, -1), slice(None)), (slice(1, None), slice(None)))):
+        both = roi[a] & roi[b]
+        d = grid.points[b] - grid.points[a]
+        with np.errstate(invalid="ignore"):
+            dist = np.linalg.norm(d, axis=-1)
+            near = both & (dist <= np.minimum(link[a], link[b]))
+            unit = d / np.where(dist > 0, dist, 1.0)[..., None]
+            # Concave crease: (n_b - n_a) . (p_b - p_a) < 0 (METHOD: convexity criterion).
+            convexity = np.einsum("hwi,hwi->hw", grid.normals[b] - grid.normals[a], unit)
+        known = grid.normal_ok[a] & grid.normal_ok[b]
+        with np.errstate(invalid="ignore"):
+            base = np.minimum(link[a], link[b])
+            close = dist <= params.link_spacings_unknown * base / params.link_spacings
+            # On a surface seen at a grazing angle neighbouring cells lie further apart.
+            reach = base / np.maximum(np.minimum(slant[a], slant[b]), MIN_SLANT_COS)
+            ok_known = both & (dist <= reach) & (convexity >= -sin_tol)
+        near = np.where(known, ok_known, near & close)
+        rows.append(ids[a][near])
+        cols.append(ids[b][near])
+    r, c = np.concatenate(rows), np.concatenate(cols)
+    graph = coo_matrix((np.ones(len(r), dtype=np.int8), (r, c)), shape=(h * w, h * w))
+    _, labels = connected_components(graph, directed=False)
+    labels = labels.reshape(h, w)
+    out = np.full((h, w), -1, dtype=np.int64)
+    roi_labels = labels[roi]
+    uniq, inverse, counts = np.unique(roi_labels, return_inverse=True, return_counts=True)
+    big = counts >= params.min_instance_cells
+    # Instance ids 0..K-1, largest first: a stable, readable order.
+    order = np.argsort(-counts[big], kind="stable")
+    new_id = np.full(len(uniq), -1, dtype=np.int64)
+    new_id[np.flatnonzero(big)[order]] = np.arange(int(big.sum()))
+    out[roi] = new_id[inverse.reshape(-1)]
+    return out
+
+
+def _spread_cut(grid: _Grid, labels: np.ndarray, cut: np.ndarray, params: SceneParams
+                ) -> np.ndarray:
+    """Instances next to a border-cut one (within ``cut_link_m`` in 3-D between
+    neighbouring cells, whatever the crease) are pieces of the same cut thing."""
+    num = len(cut)
+    if num == 0 or not cut.any():
+        return cut
+    pairs = []
+    for a, b in (((slice(None), slice(None, -1)), (slice(None), slice(1, None))),
+                 ((slice(None, -1), slice(None)), (slice(1, None), slice(None))),
+                 ((slice(None, -1), slice(None, -1)), (slice(1, None), slice(1, None))),
+                 ((slice(None, -1), slice(1, None)), (slice(1, None), slice(None, -1)))):
+        la, lb = labels[a], labels[b]
+        with np.errstate(invalid="ignore"):
+            close = np.linalg.norm(grid.points[b] - grid.points[a], axis=-1) <= params.cut_link_m
+        sel = (la >= 0) & (lb >= 0) & (la != lb) & close
+        pairs.append(np.stack([la[sel], lb[sel]], axis=1))
+    edges = np.unique(np.concatenate(pairs), axis=0)
+    if len(edges) == 0:
+        return cut
+    graph = coo_matrix((np.ones(len(edges), dtype=np.int8), (edges[:, 0], edges[:, 1])),
+                       shape=(num, num))
+    _, comp = connected_components(graph, directed=False)
+    return np.isin(comp, comp[cut])
+
+
+def _extruded_com(
+    local: np.ndarray, heights: np.ndarray, labels: np.ndarray, num: int, cell_m: float
+) -> np.ndarray:
+    """(num, 3) centre of mass (plane coords e1, e2, height) of each labelled point set,
+    the visible surface extruded down to the support: on a ``cell_m`` raster, each cell
+    is a column up to its highest point."""
+    com = np.zeros((num, 3))
+    if num == 0 or len(labels) == 0:
+        return com
+    ij = np.floor(local[:, :2] / cell_m).astype(np.int64)
+    ij -= ij.min(axis=0)
+    span = ij.max(axis=0) + 1
+    key = (labels * span[0] + ij[:, 0]) * span[1] + ij[:, 1]
+    uniq, inverse = np.unique(key, return_inverse=True)
+    top = np.zeros(len(uniq))
+    np.maximum.at(top, inverse, np.maximum(heights, 0.0))
+    owner = uniq // (span[0] * span[1])
+    cell_xy = np.zeros((len(uniq), 2))
+    counts = np.bincount(inverse, minlength=len(uniq)).astype(np.float64)
+    for k in range(2):
+        cell_xy[:, k] = np.bincount(inverse, local[:, k], minlength=len(uniq)) / counts
+    weight = np.maximum(top, 1e-4)
+    total = np.bincount(owner, weight, minlength=num)
+    safe = np.where(total > 0, total, 1.0)
+    for k in range(2):
+        com[:, k] = np.bincount(owner, weight * cell_xy[:, k], minlength=num) / safe
+    com[:, 2] = np.bincount(owner, weight * top / 2.0, minlength=num) / safe
+    return com
+
+
+def build_scene(cloud: Cloud, params: SceneParams | None = None) -> Scene:
+    """The scene model of one preprocessed frame (see the module docstring).
+
+    ``cloud`` must carry its full-resolution ``depth_m``, ``valid_mask`` and
+    ``intrinsics`` (as ``preprocess`` gives it). Never raises on a partial scene: no
+    support, an object filling the view or a tilted camera give a scene with warnings.
+    """
+    params = params or SceneParams()
+    if cloud.depth_m is None or cloud.intrinsics is None:
+        raise ValueError("the scene model needs the cloud's depth image and intrinsics")
+    grid = _grid(cloud, params)
+    focal = min(cloud.intrinsics.fx, cloud.intrinsics.fy)
+    grid_pts = grid.points[grid.valid]
+    warnings: list[str] = []
+    extrinsic_up = None if cloud.frame == "camera" else cloud.T_base_cam[:3, :3].T @ _BASE_UP
+    support = _find_support(grid_pts, extrinsic_up, params)
+    if extrinsic_up is not None:
+        up, source = extrinsic_up / np.linalg.norm(extrinsic_up), "extrinsics"
+        if support is None:
+            # No support within the tilt limit: say whether a plane disagreeing with the
+            # given base +z was seen, since that points at a wrong camera_to_base.
+            tilted = _find_support(grid_pts, None, params)
+            if tilted is not None:
+                angle = math.degrees(math.acos(float(np.clip(tilted.normal @ up, -1, 1))))
+                if angle > params.up_disagreement_deg:
+                    warnings.append(
+                        f"the dominant plane's normal is {angle:.0f} degrees from "
+                        "camera_to_base's +z: check the extrinsics")
+        else:
+            angle = math.degrees(math.acos(float(np.clip(support.normal @ up, -1, 1))))
+            if angle > params.up_disagreement_deg:
+                warnings.append(f"the support plane's normal is {angle:.0f} degrees from "
+                                "camera_to_base's +z: check the extrinsics")
+    elif support is not None:
+        up, source = support.normal.copy(), "support"
+        warnings.append(WARN_UP_FROM_PLANE)
+    else:
+        up, source = _CAMERA_UP.copy(), "camera"
+        warnings.append(WARN_UP_FROM_CAMERA)
+    if support is not None and support.normal @ up < 0:
+        support = Plane(-support.normal, -support.offset, support.inliers)
+
+    basis = _plane_basis(up)
+    walls: list[tuple[np.ndarray, float]] = []
+    h, w = grid.valid.shape
+    flat_pts = np.nan_to_num(grid.points.reshape(-1, 3))
+    local = flat_pts @ basis.T
+    if support is not None:
+        heights = (flat_pts @ support.normal + support.offset).reshape(h, w)
+        inl = np.zeros(h * w, dtype=bool)
+        inl[np.flatnonzero(grid.valid.reshape(-1))[support.inliers]] = True
+        extent = _Extent(local[inl, :2], params.extent_margin_m)
+        over = extent.contains(local[:, :2]).reshape(h, w)
+        roi = (grid.valid & over & (heights > params.min_height_m)
+               & (heights <= params.max_height_m))
+        if roi.sum() < params.min_instance_cells:
+            warnings.append(WARN_NOTHING_ON_SUPPORT)
+            roi = grid.valid & over & (heights <= params.max_height_m)
+            heights = np.where(roi, np.maximum(heights, 0.0) + params.min_height_m, heights)
+        else:
+            walls = _walls(grid.points[roi], heights[roi], up, int(grid.valid.sum()),
+                           flat_pts[inl], params, np.random.default_rng(params.ransac_seed))
+            for normal, offset in walls:
+                # On the wall, or behind it as the camera sees it: outside the bin.
+                with np.errstate(invalid="ignore"):
+                    roi &= ~(flat_pts @ normal + offset <= params.wall_distance_m).reshape(h, w)
+    else:
+        warnings.append(WARN_NO_SUPPORT)
+        # Heights against the lowest visible point along up: the extrusion then goes down
+        # to the lowest thing seen.
+        along = local[:, 2].reshape(h, w)
+        floor = np.nanmin(np.where(grid.valid, along, np.nan)) if grid.valid.any() else 0.0
+        heights = along - floor
+        roi = grid.valid.copy()
+        extent = None
+    grid_labels = _components(grid, roi, params, focal)
+    num = int(grid_labels.max()) + 1 if grid_labels.size else 0
+
+    # Per instance: centre of mass, extent, border, holes.
+    lab_flat = grid_labels.reshape(-1)
+    on = lab_flat >= 0
+    com_local = _extruded_com(local[on], heights.reshape(-1)[on], lab_flat[on], num,
+                              params.com_cell_m)
+    if support is not None:
+        # Height above the support -> a position: the support's foot plus the height.
+        com_up = com_local[:, 2] - support.offset  # n . p + d = height, n = up
+    else:
+        com_up = com_local[:, 2] + (floor if grid.valid.any() else 0.0)
+    com_cam = (np.column_stack([com_local[:, :2], com_up]) @ basis) if num else np.zeros((0, 3))
+    com_base = transform_points(cloud.T_base_cam, com_cam) if num else com_cam
+    # The border band: the ROI's extent margin can keep a cut thing's last cells off the
+    # very edge of the image.
+    band = max(1, int(math.ceil(params.border_band_fraction * max(h, w))))
+    border = np.zeros((h, w), dtype=bool)
+    border[:band, :] = border[-band:, :] = border[:, :band] = border[:, -band:] = True
+    cut = np.bincount(lab_flat[on & border.reshape(-1)], minlength=num) > 0
+    cut = _spread_cut(grid, grid_labels, cut, params)
+    cells = np.bincount(lab_flat[on], minlength=num)
+    hole_next = np.zeros((h, w), dtype=bool)
+    inval = ~grid.valid
+    hole_next[:, :-1] |= inval[:, 1:]
+    hole_next[:, 1:] |= inval[:, :-1]
+    hole_next[:-1, :] |= inval[1:, :]
+    hole_next[1:, :] |= inval[:-1, :]
+    holes = np.bincount(lab_flat[on & hole_next.reshape(-1)], minlength=num)
+
+    # Cloud rows: height and ROI from the points themselves, instances from the grid.
+    pts = np.asarray(cloud.points_cam_m, dtype=np.float64)
+    walls = walls if support is not None and WARN_NOTHING_ON_SUPPORT not in warnings else []
+    if support is not None:
+        row_height = (pts @ support.normal + support.offset).astype(np.float32)
+        row_roi = extent.contains(pts @ basis[:2].T) if extent is not None else np.ones(
+            len(pts), bool)
+        row_roi &= row_height <= params.max_height_m
+        if WARN_NOTHING_ON_SUPPORT not in warnings:
+            row_roi &= row_height > params.min_height_m
+        for normal, offset in walls:
+            row_roi &= pts @ normal + offset > params.wall_distance_m
+    else:
+        row_height = np.full(len(pts), np.nan, dtype=np.float32)
+        row_roi = np.ones(len(pts), dtype=bool)
+    probe = Scene(up, source, support, row_height, row_roi, np.zeros(0, np.int64), (),
+                  grid_labels, grid.stride, np.zeros((0, 3), np.float32), ())
+    row_labels = probe.instance_at_pixels(cloud.pixels_uv) if len(pts) else np.zeros(0, np.int64)
+    row_labels = np.where(row_roi, row_labels, -1)
+    rows_sorted = np.argsort(row_labels, kind="stable")
+    bounds = np.searchsorted(row_labels[rows_sorted], np.arange(num + 1))
+    instances = []
+    for k in range(num):
+        sel = lab_flat == k
+        ext_xy = np.ptp(local[sel, :2], axis=0) if sel.any() else np.zeros(2)
+        top = float(np.max(heights.reshape(-1)[sel])) if sel.any() else 0.0
+        instances.append(Instance(
+            id=k,
+            rows=rows_sorted[bounds[k]:bounds[k + 1]].astype(np.int64),
+            com_cam_m=com_cam[k].astype(np.float64),
+            com_base_m=np.asarray(com_base[k], dtype=np.float64),
+            extent_m=np.array([ext_xy[0], ext_xy[1], top]),
+            cut_by_border=bool(cut[k]),
+            num_cells=int(cells[k]),
+            hole_fraction=float(holes[k] / max(cells[k], 1)),
+        ))
+    return Scene(
+        up_cam=up.astype(np.float64),
+        up_source=source,
+        support=support,
+        height_m=row_height,
+        roi=row_roi,
+        instance_labels=row_labels.astype(np.int64),
+        instances=tuple(instances),
+        grid_labels=grid_labels,
+        grid_stride=grid.stride,
+        obstacles_cam_m=grid_pts.astype(np.float32),
+        warnings=tuple(warnings),
+    )

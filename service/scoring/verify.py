@@ -1,0 +1,339 @@
+"""Verified, refined candidates: the last stage of both policies.
+
+A policy proposes candidate rows of the cloud with a prior score (the network's
+probability, or the analytic quality). For the best ``num_verified`` of them this stage
+
+1. keeps only candidates on an object instance of the scene model (when it has any);
+2. tries the candidate and points around it within ``refine_radius_m`` on the same
+   instance (two rings and two steps toward the instance's centre of mass, taken on the
+   full-resolution depth image);
+3. scores every try on the observed surface: seal on the depth image, approach from a
+   plane fitted over the cup's footprint, wrench about the instance's estimated centre
+   of mass, collision of the cup body with the observed scene;
+4. keeps, per candidate, the try of highest quality, and scores it
+   ``quality ** (1 - prior_weight) * prior ** prior_weight``.
+
+Instances the image border cuts are not candidates while an uncut instance has one.
+
+Camera frame, metres, throughout.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from service.geometry.camera import CameraIntrinsics, project
+from service.geometry.preprocess import Cloud
+from service.scene import Scene
+from service.scoring.suction import (
+    DepthSurface,
+    SuctionModelParams,
+    SuctionScores,
+    Surface,
+    SurfaceIndex,
+    score_suction,
+)
+
+WARN_OFF_OBJECTS = "no candidate lies on an object the scene model found"
+
+
+@dataclass(frozen=True)
+class VerifyParams:
+    """Knobs of candidate verification; metres."""
+
+    num_verified: int = 16
+    #: At most this many of the verified candidates on one instance.
+    per_instance_cap: int = 4
+    #: Also verified: on each of this many instances (largest first), the candidate
+    #: nearest the instance's centre of mass across gravity, whatever its prior.
+    centre_proposals: int = 8
+    refine_radius_m: float = 0.015
+    ring_points: int = 6
+    prior_weight: float = 0.3
+    suction: SuctionModelParams = field(default_factory=SuctionModelParams)
+
+
+@dataclass(frozen=True)
+class VerifiedCandidates:
+    """Refined candidates, one row each, in the order given (not ranked).
+
+    ``positions_cam_m`` (K, 3), ``normals_cam`` (K, 3) unit toward the camera,
+    ``pixels_uv`` (K, 2), ``scores`` (K,) final, ``prior`` (K,), ``seal``, ``wrench``,
+    ``quality`` (K,), ``collision`` (K,) bool, ``instance`` (K,) int64 (-1: none),
+    ``source_rows`` (K,) the cloud row each was refined from.
+    """
+
+    positions_cam_m: np.ndarray
+    normals_cam: np.ndarray
+    pixels_uv: np.ndarray
+    scores: np.ndarray
+    prior: np.ndarray
+    seal: np.ndarray
+    wrench: np.ndarray
+    quality: np.ndarray
+    collision: np.ndarray
+    instance: np.ndarray
+    source_rows: np.ndarray
+    warnings: tuple[str, ...] = ()
+
+    def __len__(self) -> int:
+        return int(self.scores.shape[0])
+
+
+
+class GatheredSurface:
+    """One gather of a surface's neighbourhoods around fixed centres at the largest
+    radius any later query will use; later queries (same centres, smaller radii) are
+    filters of it. The footprint normals and the seal share one image gather."""
+
+    def __init__(self, surface: Surface, centres_m: np.ndarray, radius_m: float) -> None:
+        self.surface = surface
+        self.centres_m = np.asarray(centres_m, dtype=np.float64)
+        self.radius_m = radius_m
+        self.owner, self.points = surface.neighbourhoods(self.centres_m, radius_m)
+        d = np.asarray(self.points, dtype=np.float64) - self.centres_m[self.owner]
+        self._dist_sq = np.einsum("ij,ij->i", d, d)
+
+    def neighbourhoods(
+        self, centres_m: np.ndarray, radius_m: float
+    ) -> tuple[np.ndarray, np.ndarray]:
+        if radius_m > self.radius_m + 1e-12 or not np.array_equal(centres_m, self.centres_m):
+            return self.surface.neighbourhoods(centres_m, radius_m)
+        keep = self._dist_sq <= radius_m * radius_m
+        return self.owner[keep], self.points[keep]
+
+    def sample_spacing_m(self, centres_m: np.ndarray, radius_m: float) -> np.ndarray | None:
+        return self.surface.sample_spacing_m(centres_m, radius_m)
+
+
+def seal_query_radius(
+    surface: Surface, contacts_m: np.ndarray, cup_radius_m: float, params: SuctionModelParams
+) -> float:
+    """The largest radius ``seal_scores`` will query ``surface`` with at these contacts."""
+    window = params.seal_height_window * cup_radius_m
+    spacing = surface.sample_spacing_m(contacts_m, math.hypot(cup_radius_m + params.ring_band_m,
+                                                              window))
+    band = params.ring_band_m
+    if spacing is not None and len(spacing):
+        band = max(band, params.spacing_band_factor * float(np.max(spacing)))
+    return math.hypot(cup_radius_m + band, window)
+
+
+def footprint_normals(
+    surface: Surface, contacts_cam_m: np.ndarray, radius_m: float
+) -> np.ndarray:
+    """Unit normals (M, 3) of the plane fitted to the readings within ``radius_m`` of each
+    contact (camera frame), oriented toward the camera."""
+    contacts = np.asarray(contacts_cam_m, dtype=np.float64).reshape(-1, 3)
+    num = len(contacts)
+    owner, points = surface.neighbourhoods(contacts, radius_m)
+    d = np.asarray(points, dtype=np.float64) - contacts[owner]
+    counts = np.bincount(owner, minlength=num).astype(np.float64)
+    safe = np.maximum(counts, 1.0)
+    sums = np.stack([np.bincount(owner, d[:, i], minlength=num) for i in range(3)], 1)
+    mean = sums / safe[:, None]
+    cov = np.empty((num, 3, 3))
+    for i in range(3):
+        for j in range(i, 3):
+            second = np.bincount(owner, d[:, i] * d[:, j], minlength=num) / safe
+            cov[:, i, j] = cov[:, j, i] = second - mean[:, i] * mean[:, j]
+    _, vecs = np.linalg.eigh(cov)
+    normals = vecs[:, :, 0]
+    few = counts < 3
+    normals[few] = -contacts[few] / np.linalg.norm(contacts[few], axis=1, keepdims=True)
+    flip = np.einsum("ij,ij->i", normals, contacts) > 0  # must face the camera at the origin
+    normals[flip] *= -1
+    return normals
+
+
+def contact_coms(scene: Scene, instance: np.ndarray, contacts_cam_m: np.ndarray) -> np.ndarray:
+    """(M, 3) centre of mass behind each contact: its instance's estimate, or, off every
+    instance, a point 2 cm below the contact along gravity (no lever arm to judge)."""
+    com = np.asarray(contacts_cam_m, dtype=np.float64) - 0.02 * scene.up_cam
+    on = instance >= 0
+    if np.any(on) and scene.instances:
+        table = np.stack([inst.com_cam_m for inst in scene.instances])
+        com[on] = table[instance[on]]
+    return com
+
+
+def score_observed(
+    surface: DepthSurface,
+    obstacles: Surface,
+    scene: Scene,
+    contacts_cam_m: np.ndarray,
+    instance: np.ndarray,
+    cup_radius_m: float,
+    params: SuctionModelParams,
+) -> tuple[np.ndarray, SuctionScores]:
+    """(footprint normals (M, 3), scores) of contacts on the observed depth, each about
+    the centre of mass of its instance, gravity against the scene's up."""
+    contacts = np.asarray(contacts_cam_m, dtype=np.float64).reshape(-1, 3)
+    gathered = GatheredSurface(
+        surface, contacts, seal_query_radius(surface, contacts, cup_radius_m, params))
+    normals = footprint_normals(gathered, contacts, cup_radius_m)
+    scores = score_suction(
+        gathered, contacts, -normals, contact_coms(scene, instance, contacts),
+        scene.gravity_cam, cup_radius_m, obstacles=obstacles, params=params,
+        chunk=max(1, len(contacts)),
+    )
+    return normals, scores
+
+
+def _tangent_offsets(normals: np.ndarray, towards: np.ndarray, radius_m: float,
+                     ring_points: int) -> np.ndarray:
+    """(M, P, 3) offsets in each contact's tangent plane: zero, a ring at 2/3 of the
+    radius, and two steps along ``towards`` (M, 3) (half the radius, and the radius)."""
+    n = normals / np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
+    ref = np.where(np.abs(n[:, :1]) < 0.9, np.array([[1.0, 0.0, 0.0]]),
+                   np.array([[0.0, 1.0, 0.0]]))
+    e1 = ref - np.sum(ref * n, axis=1, keepdims=True) * n
+    e1 /= np.linalg.norm(e1, axis=1, keepdims=True)
+    e2 = np.cross(n, e1)
+    steps = [np.zeros((len(n), 3))]
+    r = 2.0 * radius_m / 3.0
+    for j in range(ring_points):
+        a = 2 * math.pi * j / ring_points
+        steps.append(r * (math.cos(a) * e1 + math.sin(a) * e2))
+    t = towards - np.sum(towards * n, axis=1, keepdims=True) * n
+    t_norm = np.linalg.norm(t, axis=1, keepdims=True)
+    t = np.where(t_norm > 1e-9, t / np.maximum(t_norm, 1e-12), 0.0)
+    for r in (radius_m / 2, radius_m):
+        steps.append(r * t * np.minimum(1.0, t_norm / r))
+    return np.stack(steps, axis=1)
+
+
+def _surface_at(depth_m: np.ndarray, rays: np.ndarray, intrinsics: CameraIntrinsics,
+                points_cam_m: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The observed surface point under each camera-frame point (M, 3): (points (M, 3),
+    pixels (M, 2), ok (M,)) -- the reading of the pixel it projects to."""
+    uv = np.rint(project(points_cam_m, intrinsics))
+    h, w = depth_m.shape
+    ok = np.all(np.isfinite(uv), axis=1)
+    u = np.clip(np.nan_to_num(uv[:, 0]), 0, w - 1).astype(np.int64)
+    v = np.clip(np.nan_to_num(uv[:, 1]), 0, h - 1).astype(np.int64)
+    ok &= (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
+    z = depth_m[v, u]
+    ok &= np.isfinite(z)
+    pts = rays[v, u].astype(np.float64) * np.where(ok, z, 0.0)[:, None]
+    return pts, np.stack([u, v], axis=1).astype(np.float64), ok
+
+
+def _select(cloud: Cloud, scene: Scene, rows: np.ndarray, prior: np.ndarray,
+            params: VerifyParams) -> np.ndarray:
+    """Positions in ``rows`` to verify: best prior first, at most ``per_instance_cap``
+    per instance, ``num_verified`` in all; then the centre proposals."""
+    order = np.argsort(-prior, kind="stable")
+    inst = scene.instance_labels[rows[order]]
+    # Rank of each candidate within its instance, in prior order.
+    by_inst = np.lexsort((np.arange(len(order)), inst))
+    first = np.r_[True, inst[by_inst][1:] != inst[by_inst][:-1]]
+    starts = np.maximum.accumulate(np.where(first, np.arange(len(order)), 0))
+    within = np.empty(len(order), dtype=np.int64)
+    within[by_inst] = np.arange(len(order)) - starts
+    keep = order[within < params.per_instance_cap][: params.num_verified]
+    # Centre proposals: the candidate nearest the centre of mass of each large instance.
+    big = sorted(scene.instances, key=lambda i: (i.cut_by_border, -i.num_cells))
+    big = big[: params.centre_proposals]
+    if big and len(rows):
+        inst = scene.instance_labels[rows]
+        pts = cloud.points_cam_m[rows].astype(np.float64)
+        up = scene.up_cam
+        extra = []
+        for item in big:
+            on = np.flatnonzero(inst == item.id)
+            if len(on) == 0:
+                continue
+            d = pts[on] - item.com_cam_m
+            across = d - np.outer(d @ up, up)
+            extra.append(on[int(np.argmin(np.einsum("ij,ij->i", across, across)))])
+        keep = np.unique(np.concatenate([keep, np.asarray(extra, dtype=np.int64)]))
+    return keep
+
+
+def verify_candidates(
+    cloud: Cloud,
+    scene: Scene,
+    rows: np.ndarray,
+    prior: np.ndarray,
+    normals_cam: np.ndarray | None,
+    cup_radius_m: float,
+    params: VerifyParams | None = None,
+) -> VerifiedCandidates:
+    """Verify and refine candidates (``rows`` (M,) of ``cloud`` with ``prior`` (M,) in
+    [0, 1] and optionally the normals (M, 3) they were proposed with); see the module
+    docstring."""
+    params = params or VerifyParams()
+    if cloud.depth_m is None or cloud.intrinsics is None:
+        raise ValueError("verification needs the cloud's depth image and intrinsics")
+    rows = np.asarray(rows, dtype=np.int64).reshape(-1)
+    prior = np.clip(np.asarray(prior, dtype=np.float64).reshape(-1), 0.0, 1.0)
+    warnings: list[str] = []
+    on_object = scene.instance_labels[rows] >= 0 if len(rows) else np.zeros(0, bool)
+    if scene.instances and len(rows):
+        if not np.any(on_object):
+            warnings.append(WARN_OFF_OBJECTS)
+        else:
+            # Things the image border cuts are not candidates while an uncut one is.
+            cut = np.array([inst.cut_by_border for inst in scene.instances])
+            uncut = on_object & ~cut[np.maximum(scene.instance_labels[rows], 0)]
+            keep = uncut if np.any(uncut) else on_object
+            rows, prior = rows[keep], prior[keep]
+            if normals_cam is not None:
+                normals_cam = np.asarray(normals_cam)[keep]
+    pick = _select(cloud, scene, rows, prior, params) if len(rows) else np.zeros(0, np.int64)
+    rows, prior = rows[pick], prior[pick]
+    num = len(rows)
+    if num == 0:
+        empty = np.zeros(0)
+        return VerifiedCandidates(np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 2)),
+                                  empty, empty, empty, empty, empty, np.zeros(0, bool),
+                                  np.zeros(0, np.int64), np.zeros(0, np.int64),
+                                  tuple(warnings))
+    contacts = cloud.points_cam_m[rows].astype(np.float64)
+    instance = scene.instance_labels[rows]
+    base_normals = (np.asarray(normals_cam, dtype=np.float64)[pick] if normals_cam is not None
+                    else -contacts / np.linalg.norm(contacts, axis=1, keepdims=True))
+    towards = contact_coms(scene, instance, contacts) - contacts
+    offsets = _tangent_offsets(base_normals, towards, params.refine_radius_m,
+                               params.ring_points)
+    tries = offsets.shape[1]
+    surface = DepthSurface(cloud.depth_m, cloud.intrinsics, cloud.valid_mask)
+    guess = (contacts[:, None, :] + offsets).reshape(-1, 3)
+    pts, uv, ok = _surface_at(surface.depth_m, surface.rays, cloud.intrinsics, guess)
+    owner = np.repeat(np.arange(num), tries)
+    ok[::tries] = True  # the candidate itself is always tried
+    pts[::tries], uv[::tries] = contacts, cloud.pixels_uv[rows]
+    near = np.linalg.norm(pts - contacts[owner], axis=1) <= 1.5 * params.refine_radius_m
+    same = scene.instance_at_pixels(uv) == instance[owner]
+    ok &= near & (same | (instance[owner] < 0))
+    ok[::tries] = True
+    idx = np.flatnonzero(ok)
+    obstacles = SurfaceIndex(scene.obstacles_cam_m)
+    normals, sc = score_observed(surface, obstacles, scene, pts[idx], instance[owner[idx]],
+                                 cup_radius_m, params.suction)
+    # Best try per candidate: highest quality, the earliest (the candidate itself) on ties.
+    order = np.lexsort((idx, -sc.quality, owner[idx]))
+    first = np.r_[True, owner[idx][order][1:] != owner[idx][order][:-1]]
+    best = order[first]
+    assert len(best) == num
+    quality = sc.quality[best]
+    w = params.prior_weight
+    scores = quality ** (1.0 - w) * prior ** w
+    return VerifiedCandidates(
+        positions_cam_m=pts[idx][best],
+        normals_cam=normals[best],
+        pixels_uv=uv[idx][best],
+        scores=scores,
+        prior=prior,
+        seal=sc.seal[best],
+        wrench=sc.wrench[best],
+        quality=quality,
+        collision=sc.collision[best] > 0.5,
+        instance=instance,
+        source_rows=rows,
+        warnings=tuple(warnings),
+    )

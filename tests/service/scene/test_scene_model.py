@@ -1,0 +1,106 @@
+"""The scene model: support, up, region of interest, instances and their centres of mass."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from service.geometry.camera import CameraIntrinsics
+from service.geometry.preprocess import preprocess
+from service.geometry.synthetic import Box, Cylinder, Scene, look_at, render_depth
+from service.policies.analytic import ANALYTIC_PREPROCESS
+from service.scene import build_scene
+from service.scene.model import WARN_UP_FROM_PLANE
+
+INTR = CameraIntrinsics(fx=600.0, fy=600.0, cx=319.5, cy=239.5, width=640, height=480)
+T_BASE_CAM = look_at(np.array([0.05, -0.30, 0.70]), np.array([0.05, 0.02, 0.0]))
+BOX = Box(center_m=(0.0, 0.0, 0.05), size_m=(0.20, 0.15, 0.10))
+CAN = Cylinder(center_xy_m=(0.18, 0.10), radius_m=0.04, height_m=0.12)
+SCENE = Scene(boxes=(BOX,), cylinders=(CAN,))
+
+
+def _scene(depth_m, T=T_BASE_CAM):
+    return build_scene(preprocess(depth_m, INTR, T, ANALYTIC_PREPROCESS))
+
+
+def _angle_deg(a, b) -> float:
+    return float(np.degrees(np.arccos(np.clip(a @ b / np.linalg.norm(a) / np.linalg.norm(b),
+                                              -1, 1))))
+
+
+@pytest.fixture(scope="module")
+def depth():
+    return render_depth(SCENE, INTR, T_BASE_CAM)
+
+
+def test_scene_finds_the_table_and_one_instance_per_object(depth):
+    scene = _scene(depth)
+    assert scene.up_source == "extrinsics" and scene.warnings == ()
+    assert scene.support is not None
+    true_up_cam = T_BASE_CAM[:3, :3].T @ np.array([0.0, 0.0, 1.0])
+    assert _angle_deg(scene.support.normal, true_up_cam) < 1.0
+    assert len(scene.instances) == 2
+    coms = sorted((inst.com_base_m for inst in scene.instances), key=lambda c: c[0])
+    # The box: its visible top and side faces extruded to the table give its centre.
+    np.testing.assert_allclose(coms[0], [0.0, 0.0, 0.05], atol=0.015)
+    np.testing.assert_allclose(coms[1][:2], CAN.center_xy_m, atol=0.015)
+    assert abs(coms[1][2] - CAN.height_m / 2) < 0.015
+    assert not any(inst.cut_by_border for inst in scene.instances)
+
+
+def test_table_points_are_outside_the_region_of_interest(depth):
+    cloud = preprocess(depth, INTR, T_BASE_CAM, ANALYTIC_PREPROCESS)
+    scene = build_scene(cloud)
+    on_table = np.abs(cloud.points_base_m[:, 2]) < 0.003
+    assert on_table.sum() > 100
+    assert not scene.roi[on_table].any()
+    assert np.all(scene.instance_labels[on_table] == -1)
+    on_box_top = np.abs(cloud.points_base_m[:, 2] - 0.10) < 0.003
+    # All but the rim, where a grid cell may fall just past the edge.
+    assert np.mean(scene.instance_labels[on_box_top] >= 0) > 0.9
+
+
+def test_without_extrinsics_up_comes_from_the_support(depth):
+    scene = _scene(depth, np.eye(4))
+    assert scene.up_source == "support" and WARN_UP_FROM_PLANE in scene.warnings
+    true_up_cam = T_BASE_CAM[:3, :3].T @ np.array([0.0, 0.0, 1.0])
+    assert _angle_deg(scene.up_cam, true_up_cam) < 1.0
+    assert len(scene.instances) == 2
+
+
+def test_extrinsics_that_disagree_with_the_support_are_reported(depth):
+    # A camera_to_base tilted by 40 degrees about base x: its +z is not the table's normal.
+    c, s = np.cos(np.radians(40)), np.sin(np.radians(40))
+    tilt = np.array([[1, 0, 0, 0], [0, c, -s, 0], [0, s, c, 0], [0, 0, 0, 1.0]])
+    scene = _scene(depth, tilt @ T_BASE_CAM)
+    assert any("check the extrinsics" in w for w in scene.warnings)
+
+
+def test_a_thing_the_image_border_cuts_is_flagged():
+    big = Box(center_m=(0.05, 0.45, 0.08), size_m=(0.5, 0.3, 0.16))  # off the top of the view
+    depth = render_depth(Scene(boxes=(BOX, big)), INTR, T_BASE_CAM)
+    scene = _scene(depth)
+    cut = [inst for inst in scene.instances if inst.cut_by_border]
+    whole = [inst for inst in scene.instances if not inst.cut_by_border]
+    assert cut and whole
+    assert any(np.linalg.norm(inst.com_base_m[:2] - BOX.center_m[:2]) < 0.02 for inst in whole)
+
+
+def test_a_frame_with_no_support_still_gives_a_scene():
+    # Looking straight at one large box face: no plane within the tilt of up to stand on.
+    T = look_at(np.array([0.0, -0.6, 0.1]), np.array([0.0, 0.0, 0.1]))
+    wall = Box(center_m=(0.0, 0.0, 0.5), size_m=(2.0, 0.1, 1.0))
+    depth = render_depth(Scene(table_z_m=-5.0, boxes=(wall,)), INTR, T)
+    scene = _scene(depth, T)
+    assert scene.support is None
+    assert any("no support plane" in w for w in scene.warnings)
+    assert len(scene.instances) >= 1
+
+
+def test_instance_at_pixels_reads_the_grid(depth):
+    scene = _scene(depth)
+    box = min(scene.instances, key=lambda i: np.linalg.norm(i.com_base_m[:2]))
+    cloud = preprocess(depth, INTR, T_BASE_CAM, ANALYTIC_PREPROCESS)
+    rows = box.rows
+    assert len(rows) > 50
+    np.testing.assert_array_equal(scene.instance_at_pixels(cloud.pixels_uv[rows]), box.id)
