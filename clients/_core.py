@@ -9,12 +9,14 @@ decides when and how long to wait before a retry. The shells in ``sync_client`` 
 from __future__ import annotations
 
 import base64
+import datetime
 import email.utils
 import io
 import json
 import logging
 import math
 import time
+import urllib.parse
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from importlib import metadata
@@ -38,6 +40,9 @@ from service.schemas import (
     DEFAULT_TOP_K,
     DepthImage,
     ExcludeRegion,
+    FailureReason,
+    FeedbackRequest,
+    Grasp,
     Intrinsics,
     PredictRequest,
     PredictResponse,
@@ -52,6 +57,9 @@ PREDICT_PATH = "/v1/predict"
 HEALTH_PATH = "/healthz"
 READY_PATH = "/readyz"
 MODELS_PATH = "/v1/models"
+FEEDBACK_PATH = "/v1/feedback"
+FEEDBACK_STATS_PATH = "/v1/feedback/stats"
+REQUESTS_PATH = "/v1/requests"
 
 #: Where ``make serve`` listens by default.
 DEFAULT_BASE_URL = "http://127.0.0.1:8000"
@@ -348,6 +356,74 @@ def build_predict_request(
     if approach_axis is not None:
         fields["approach_axis"] = _vec(approach_axis, 3, "approach_axis")
     return PredictRequest(**fields)
+
+
+def build_feedback_request(
+    result: PredictResult | PredictResponse | str,
+    rank: int | Grasp,
+    *,
+    success: bool | None = None,
+    outcome: Literal["success", "failure"] | None = None,
+    reason: FailureReason | None = None,
+    vacuum: float | None = None,
+    robot: str | None = None,
+    tried_at: datetime.datetime | None = None,
+) -> FeedbackRequest:
+    """Build and validate the body of ``POST /v1/feedback``.
+
+    Args:
+        result: the prediction the grasp came from (or its request id).
+        rank: the rank of the grasp that was tried, or the grasp itself.
+        success: whether the pick held; or give ``outcome`` instead.
+        reason, vacuum, robot, tried_at: the optional fields of the API contract
+            (``tried_at`` defaults to when the service receives the report).
+
+    Raises:
+        ValueError: (including ``pydantic.ValidationError``) before anything is sent.
+    """
+    if (success is None) == (outcome is None):
+        raise ValueError("give exactly one of success=True/False or outcome=...")
+    if success is not None:
+        outcome = "success" if success else "failure"
+    assert outcome is not None
+    if isinstance(result, PredictResult | PredictResponse):
+        request_id = result.request_id
+    else:
+        request_id = str(result)
+    return FeedbackRequest(
+        request_id=request_id, rank=rank.rank if isinstance(rank, Grasp) else int(rank),
+        outcome=outcome, reason=reason, vacuum=vacuum, robot=robot, tried_at=tried_at,
+    )
+
+
+def serialize_feedback(request: FeedbackRequest) -> bytes:
+    """JSON bytes of a feedback report; unset optional fields are left out."""
+    return request.model_dump_json(exclude_none=True).encode("utf-8")
+
+
+def feedback_stats_path(
+    *,
+    since: datetime.datetime | None = None,
+    until: datetime.datetime | None = None,
+    model: str | None = None,
+    version: str | None = None,
+    policy: Literal["learned", "analytic"] | None = None,
+) -> str:
+    """``/v1/feedback/stats`` with the given filters as its query."""
+    query: dict[str, str] = {}
+    for name, value in (("since", since), ("until", until)):
+        if value is not None:
+            query[name] = value.isoformat()
+    for name, text in (("model", model), ("version", version), ("policy", policy)):
+        if text is not None:
+            query[name] = text
+    return f"{FEEDBACK_STATS_PATH}?{urllib.parse.urlencode(query)}" if query else \
+        FEEDBACK_STATS_PATH
+
+
+def recorded_answer_path(request_id: str) -> str:
+    """``/v1/requests/{request_id}``, the id escaped for the path."""
+    return f"{REQUESTS_PATH}/{urllib.parse.quote(request_id, safe='')}"
 
 
 class PredictKwargs(TypedDict, total=False):

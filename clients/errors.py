@@ -64,11 +64,16 @@ class PermissionDeniedError(APIError):
 
 
 class NotFoundError(APIError):
-    """404: no such endpoint or model."""
+    """404: no such endpoint or model, or (``code == "unknown_request"``) no answer
+    recorded under the request id a feedback report names."""
 
 
 class RequestTimeoutError(APIError):
     """408: the service gave up waiting for the request body (retried)."""
+
+
+class ConflictError(APIError):
+    """409: the feedback contradicts an outcome already reported for that grasp."""
 
 
 class PayloadTooLargeError(APIError):
@@ -114,6 +119,7 @@ STATUS_ERRORS: dict[int, type[APIError]] = {
     403: PermissionDeniedError,
     404: NotFoundError,
     408: RequestTimeoutError,
+    409: ConflictError,
     413: PayloadTooLargeError,
     415: UnsupportedMediaTypeError,
     422: ValidationError,

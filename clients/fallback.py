@@ -5,7 +5,9 @@ object that slides). The helper tries grasps best first through the caller's
 ``try_pick(grasp) -> bool`` (the robot motion and the vacuum sensor); after a
 failure it moves down the list, and when the list is used up (or, optionally, after
 every failure) it predicts again with an ``exclude`` sphere around every failed
-contact, so the service proposes somewhere else. The sync and async variants share
+contact, so the service proposes somewhere else. With ``report=True`` every try is
+also reported to the service (``POST /v1/feedback``), so its success rates and the
+fine-tuning set see what the robot saw. The sync and async variants share
 :class:`FallbackWalker`, which holds all the decisions.
 """
 
@@ -21,6 +23,7 @@ from typing import TYPE_CHECKING, Any, Literal
 import numpy as np
 
 from clients._core import as_exclude_regions
+from clients.errors import GraspClientError
 from clients.types import PredictResult
 from service.schemas import ExcludeRegion, Grasp, Intrinsics
 
@@ -120,6 +123,11 @@ class FallbackWalker:
     def done(self) -> bool:
         return self._reason is not None
 
+    @property
+    def current_result(self) -> PredictResult | None:
+        """The prediction the grasps now queued (and the one just taken) came from."""
+        return self._last_result
+
     def needs_prediction(self) -> bool:
         """True when the queue is empty and another prediction is allowed."""
         if self.done or self._queue:
@@ -217,6 +225,8 @@ def pick_with_fallback(
     max_attempts: int = DEFAULT_MAX_PICK_ATTEMPTS,
     max_requests: int | None = None,
     reask_after_each_failure: bool = False,
+    report: bool = False,
+    robot: str | None = None,
     **predict_options: Any,
 ) -> FallbackOutcome:
     """Try ranked grasps until one holds, re-predicting around failures.
@@ -233,6 +243,9 @@ def pick_with_fallback(
         max_requests: predictions made at most (``None``: bounded by ``max_attempts``).
         reask_after_each_failure: predict again after every failure instead of walking
             the rest of the list first.
+        report: report every try to the service (``client.report``); a report that
+            fails is logged and the walk goes on (the pick matters more than the record).
+        robot: the robot or cell name sent with each report.
         **predict_options: further ``predict`` options (``top_k``, ``exclude``, ...).
     """
     predict_options, walker = _start_walk(predict_options, exclude_radius_m, max_attempts,
@@ -252,7 +265,19 @@ def pick_with_fallback(
         grasp = walker.next_grasp()
         if grasp is None:
             return walker.outcome()
-        walker.record(grasp, bool(try_pick(grasp)))
+        source = walker.current_result
+        succeeded = bool(try_pick(grasp))
+        walker.record(grasp, succeeded)
+        if report and source is not None:
+            try:
+                client.report(source, grasp, success=succeeded, robot=robot)
+            except GraspClientError as exc:
+                _log_unreported(source, grasp, exc)
+
+
+def _log_unreported(source: PredictResult, grasp: Grasp, exc: Exception) -> None:
+    logger.warning("the try of rank %d of request %s was not reported: %s", grasp.rank,
+                   source.request_id, exc)
 
 
 async def _resolve(value: Any) -> Any:
@@ -270,6 +295,8 @@ async def apick_with_fallback(
     max_attempts: int = DEFAULT_MAX_PICK_ATTEMPTS,
     max_requests: int | None = None,
     reask_after_each_failure: bool = False,
+    report: bool = False,
+    robot: str | None = None,
     **predict_options: Any,
 ) -> FallbackOutcome:
     """The async variant of :func:`pick_with_fallback`.
@@ -293,4 +320,11 @@ async def apick_with_fallback(
         grasp = walker.next_grasp()
         if grasp is None:
             return walker.outcome()
-        walker.record(grasp, bool(await _resolve(try_pick(grasp))))
+        source = walker.current_result
+        succeeded = bool(await _resolve(try_pick(grasp)))
+        walker.record(grasp, succeeded)
+        if report and source is not None:
+            try:
+                await client.report(source, grasp, success=succeeded, robot=robot)
+            except GraspClientError as exc:
+                _log_unreported(source, grasp, exc)

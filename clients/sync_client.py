@@ -6,12 +6,13 @@ All decisions (request body, headers, error mapping, retry schedule) live in
 
 from __future__ import annotations
 
+import datetime
 import logging
 import os
 import time
 from collections.abc import Callable, Mapping
 from types import TracebackType
-from typing import Any, Unpack
+from typing import Any, Literal, Unpack
 
 import httpx
 import numpy as np
@@ -19,7 +20,17 @@ import numpy as np
 from clients import _core
 from clients.errors import APIConnectionError
 from clients.types import PredictResult
-from service.schemas import HealthResponse, Intrinsics, ModelsResponse
+from service.schemas import (
+    FailureReason,
+    FeedbackResponse,
+    FeedbackStats,
+    Grasp,
+    HealthResponse,
+    Intrinsics,
+    ModelsResponse,
+    PredictResponse,
+    RecordedAnswer,
+)
 
 logger = logging.getLogger(__name__)
 
@@ -199,3 +210,59 @@ class GraspClient:
         return _core.parse_model(
             _core.checked(self._send("GET", _core.MODELS_PATH)), ModelsResponse
         )
+
+    def report(
+        self,
+        result: PredictResult | PredictResponse | str,
+        rank: int | Grasp,
+        *,
+        success: bool | None = None,
+        outcome: Literal["success", "failure"] | None = None,
+        reason: FailureReason | None = None,
+        vacuum: float | None = None,
+        robot: str | None = None,
+        tried_at: datetime.datetime | None = None,
+    ) -> FeedbackResponse:
+        """``POST /v1/feedback``: what happened when grasp ``rank`` of ``result`` was tried.
+
+        Args:
+            result: the prediction (or its request id) the grasp came from.
+            rank: the grasp's rank, or the grasp itself.
+            success: whether the pick held (or ``outcome="success"``/``"failure"``).
+            reason: for a failure, ``"no_seal"``, ``"dropped"``, ``"collision"``,
+                ``"unreachable"`` or ``"other"``.
+            vacuum, robot, tried_at: the vacuum reading, the robot or cell, the time
+                of the try (default: when the service receives the report).
+
+        An exact repeat is answered like the first report, so the call is retried after
+        connection errors and 503 like predict.
+
+        Raises:
+            NotFoundError: (``code == "unknown_request"``) no answer under that id.
+            ConflictError: another outcome was already reported for that grasp.
+            ValidationError: e.g. a rank the answer did not have.
+        """
+        body = _core.serialize_feedback(_core.build_feedback_request(
+            result, rank, success=success, outcome=outcome, reason=reason, vacuum=vacuum,
+            robot=robot, tried_at=tried_at))
+        response = self._send("POST", _core.FEEDBACK_PATH, content=body)
+        return _core.parse_model(_core.checked(response), FeedbackResponse)
+
+    def feedback_stats(
+        self,
+        *,
+        since: datetime.datetime | None = None,
+        until: datetime.datetime | None = None,
+        model: str | None = None,
+        version: str | None = None,
+        policy: Literal["learned", "analytic"] | None = None,
+    ) -> FeedbackStats:
+        """``GET /v1/feedback/stats``: success rates overall, by model, policy and rank."""
+        path = _core.feedback_stats_path(since=since, until=until, model=model,
+                                         version=version, policy=policy)
+        return _core.parse_model(_core.checked(self._send("GET", path)), FeedbackStats)
+
+    def recorded(self, request_id: str) -> RecordedAnswer:
+        """``GET /v1/requests/{request_id}``: the recorded answer and its feedback."""
+        path = _core.recorded_answer_path(request_id)
+        return _core.parse_model(_core.checked(self._send("GET", path)), RecordedAnswer)
