@@ -86,8 +86,9 @@ SENSOR_PRESETS: tuple[SensorPreset, ...] = (
 
 #: The second sensor (evaluation only): a structured-light scanner with a PhoXi-M-like
 #: image (1032x772, about 49 x 38 deg, narrower than every training preset), its
-#: projector 75 mm to the LEFT of the camera (training shadows fall to the right) and a
-#: working range of 0.6-1.1 m. Its noise model is ``SensorModel.structured_light``.
+#: projector 75 mm to the LEFT of the camera (so shadows fall right of objects, where
+#: training's stereo shadows fall left) and a working range of 0.6-1.1 m. Its noise
+#: model is ``SensorModel.structured_light``.
 SECOND_SENSOR_PRESET = SensorPreset(
     "structured_light_1032x772", "structured", 1032, 772, 1130.0, 1130.0, -0.075,
     working_distance_m=(0.6, 1.1),
