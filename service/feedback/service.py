@@ -30,6 +30,7 @@ from service.feedback.store import (
     FeedbackStore,
     OutcomeCounts,
     StatsFilter,
+    StatsResult,
 )
 
 logger = logging.getLogger(__name__)
@@ -54,6 +55,19 @@ def _record(row: FeedbackRow) -> schemas.FeedbackRecord:
 def _counts(counts: OutcomeCounts) -> dict[str, Any]:
     return {"total": counts.total, "successes": counts.successes,
             "success_rate": counts.success_rate}
+
+
+def stats_response(result: StatsResult) -> schemas.FeedbackStats:
+    """The wire form of ``FeedbackStore.stats``."""
+    return schemas.FeedbackStats(
+        **_counts(result.overall),
+        by_model=[schemas.ModelOutcomeStats(name=c.key[0], version=c.key[1], policy=c.key[2],
+                                            **_counts(c)) for c in result.by_model],
+        by_policy=[schemas.PolicyOutcomeStats(policy=c.key[0], **_counts(c))
+                   for c in result.by_policy],
+        by_rank=[schemas.RankOutcomeStats(rank=int(c.key[0]), **_counts(c))
+                 for c in result.by_rank],
+    )
 
 
 @dataclass
@@ -162,17 +176,7 @@ class FeedbackService:
             self.metrics.frame_written(self.frames.total_bytes)
 
     def stats(self, where: StatsFilter) -> schemas.FeedbackStats:
-        result = self.store.stats(where)
-        return schemas.FeedbackStats(
-            **_counts(result.overall),
-            by_model=[schemas.ModelOutcomeStats(name=c.key[0], version=c.key[1],
-                                                policy=c.key[2], **_counts(c))
-                      for c in result.by_model],
-            by_policy=[schemas.PolicyOutcomeStats(policy=c.key[0], **_counts(c))
-                       for c in result.by_policy],
-            by_rank=[schemas.RankOutcomeStats(rank=int(c.key[0]), **_counts(c))
-                     for c in result.by_rank],
-        )
+        return stats_response(self.store.stats(where))
 
     def answer(self, request_id: str) -> schemas.RecordedAnswer:
         self.recorder.materialize(request_id)
