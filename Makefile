@@ -5,7 +5,7 @@ PORT ?= 8000
 HOST ?= 127.0.0.1
 BIN := $(VENV)/bin
 
-.PHONY: install install-dev serve test lint bench clean system-deps
+.PHONY: install install-dev serve test lint bench clean system-deps test-deps
 
 # The service imports Open3D, whose Debian wheels need libusb-1.0 at import time.
 system-deps:
@@ -21,6 +21,21 @@ system-deps:
 		exit 1; \
 	fi
 
+# The feedback tests run against a real PostgreSQL server they start themselves
+# (initdb of a temporary cluster); without the server binaries they are skipped.
+test-deps:
+	@if ls /usr/lib/postgresql/*/bin/initdb >/dev/null 2>&1 || command -v initdb >/dev/null 2>&1; then :; \
+	elif [ "$$(id -u)" = "0" ] && command -v apt-get >/dev/null 2>&1; then \
+		echo "Installing postgresql (for the feedback tests) with apt-get"; \
+		(apt-get install -y -qq --no-install-recommends postgresql >/dev/null 2>&1 || \
+		 (apt-get update -qq >/dev/null 2>&1 && \
+		  apt-get install -y -qq --no-install-recommends postgresql >/dev/null 2>&1)) || \
+		echo "apt-get could not install postgresql; the PostgreSQL tests will be skipped"; \
+	else \
+		echo "No PostgreSQL server binaries: the PostgreSQL tests will be skipped"; \
+		echo "(install them as root, e.g. 'sudo apt-get install postgresql')."; \
+	fi
+
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
@@ -31,7 +46,7 @@ install: system-deps $(BIN)/python
 		$(BIN)/pip install -q -e '.[service]' && touch $(VENV)/.installed-service; fi
 
 # Everything the tests need: training extra (torch pinned), dev tools.
-install-dev: system-deps $(BIN)/python
+install-dev: system-deps test-deps $(BIN)/python
 	@if [ ! -f $(VENV)/.installed-dev ] || [ pyproject.toml -nt $(VENV)/.installed-dev ]; then \
 		$(BIN)/pip install -q -e '.[dev]' && touch $(VENV)/.installed-dev $(VENV)/.installed-service; fi
 

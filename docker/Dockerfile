@@ -4,8 +4,9 @@
 #
 # Build from the repository root (the build context must be the repo, not docker/):
 #   docker build -f docker/Dockerfile -t suction-grasp:0.1.0 .
-# Run:
-#   docker run --rm -p 127.0.0.1:8000:8000 --read-only --tmpfs /tmp suction-grasp:0.1.0
+# Run (recorded answers and feedback in a named volume):
+#   docker run --rm -p 127.0.0.1:8000:8000 --read-only --tmpfs /tmp \
+#       -v suction-grasp-data:/var/lib/suction-grasp suction-grasp:0.1.0
 #
 # Two stages: `build` resolves and installs the `service` extra into a virtual
 # environment; `runtime` gets that environment, the few shared libraries Open3D's
@@ -69,10 +70,14 @@ RUN apt-get update \
         libx11-6 \
  && rm -rf /var/lib/apt/lists/*
 
-# A fixed numeric uid/gid, so Kubernetes' runAsNonRoot can verify it.
+# A fixed numeric uid/gid, so Kubernetes' runAsNonRoot can verify it. The data
+# directory (feedback database, recorded frames) belongs to it, so a named volume
+# mounted there starts writable by the service.
 RUN groupadd --system --gid 10001 grasp \
  && useradd --system --uid 10001 --gid grasp --no-create-home \
-        --home-dir /nonexistent --shell /usr/sbin/nologin grasp
+        --home-dir /nonexistent --shell /usr/sbin/nologin grasp \
+ && mkdir -p /var/lib/suction-grasp \
+ && chown 10001:10001 /var/lib/suction-grasp
 
 COPY --from=build /opt/venv /opt/venv
 
@@ -83,6 +88,7 @@ ENV PATH=/opt/venv/bin:$PATH \
     PYTHONUNBUFFERED=1 \
     HOME=/tmp \
     TMPDIR=/tmp \
+    SUCTION_GRASP_DATA_DIR=/var/lib/suction-grasp \
     HEALTHCHECK_PORT=8000
 
 WORKDIR /tmp

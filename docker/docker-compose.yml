@@ -1,4 +1,5 @@
-# The service and a Prometheus scraping it, on one machine:
+# The service, the PostgreSQL database of its recorded answers and pick outcomes, and
+# a Prometheus scraping it, on one machine:
 #   docker compose -f docker/docker-compose.yml up --build
 # Grasp API on http://127.0.0.1:8000, Prometheus on http://127.0.0.1:9090.
 # Both ports are published on loopback only; change the host part to expose them.
@@ -17,6 +18,12 @@ services:
       SUCTION_GRASP_MAX_INFLIGHT: "2"
       SUCTION_GRASP_MAX_QUEUE: "4"
       SUCTION_GRASP_LOG_FORMAT: json
+      # Answers and feedback in the postgres service below (change the password there
+      # and here together); recorded frames in the suction-grasp-data volume.
+      SUCTION_GRASP_DATABASE_URL: postgresql+psycopg://suction:change-me@postgres:5432/suction
+      SUCTION_GRASP_DATA_DIR: /var/lib/suction-grasp
+      SUCTION_GRASP_RECORD_FRAMES: failures
+      SUCTION_GRASP_FRAMES_MAX_BYTES: "2147483648"
       # Off for a lab bench. To require keys, set SUCTION_GRASP_AUTH_ENABLED to
       # "true" and SUCTION_GRASP_API_KEYS to a comma-separated list (>= 16 chars each).
       SUCTION_GRASP_AUTH_ENABLED: "false"
@@ -26,6 +33,11 @@ services:
     read_only: true
     tmpfs:
       - /tmp
+    volumes:
+      - suction-grasp-data:/var/lib/suction-grasp
+    depends_on:
+      postgres:
+        condition: service_healthy
     cap_drop:
       - ALL
     security_opt:
@@ -34,6 +46,23 @@ services:
     stop_grace_period: 35s
     cpus: 2
     mem_limit: 2g
+    restart: unless-stopped
+
+  postgres:
+    image: postgres:16-bookworm
+    environment:
+      POSTGRES_USER: suction
+      POSTGRES_PASSWORD: change-me
+      POSTGRES_DB: suction
+    volumes:
+      - postgres-data:/var/lib/postgresql/data
+    healthcheck:
+      test: ["CMD", "pg_isready", "-U", "suction", "-d", "suction"]
+      interval: 5s
+      timeout: 3s
+      retries: 10
+    # Not published: only the service talks to it, over the compose network.
+    stop_grace_period: 30s
     restart: unless-stopped
 
   prometheus:
@@ -55,3 +84,5 @@ services:
 
 volumes:
   prometheus-data:
+  postgres-data:
+  suction-grasp-data:

@@ -26,3 +26,9 @@ data:
   SUCTION_GRASP_API_KEYS_FILE: /etc/suction-grasp/keys/api-keys
   SUCTION_GRASP_LOG_FORMAT: json
   SUCTION_GRASP_LOG_LEVEL: INFO
+  # Pick-outcome feedback: the database URL comes from the Secret; frames of failed
+  # picks go to the shared claim of pvc.yaml, at most 2 GiB per replica (10 x 2 GiB
+  # fits the 20 Gi claim at hpa.yaml's maxReplicas).
+  SUCTION_GRASP_DATA_DIR: /var/lib/suction-grasp
+  SUCTION_GRASP_RECORD_FRAMES: failures
+  SUCTION_GRASP_FRAMES_MAX_BYTES: "2147483648"

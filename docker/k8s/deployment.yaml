@@ -39,7 +39,7 @@ spec:
         runAsNonRoot: true
         runAsUser: 10001
         runAsGroup: 10001
-        # Lets the non-root user read the mounted API-key file.
+        # Lets the non-root user read the mounted API-key file and write the data volume.
         fsGroup: 10001
         seccompProfile:
           type: RuntimeDefault
@@ -68,6 +68,13 @@ spec:
           # of threads and the CFS quota would throttle every inference. Cap them at
           # the limit.
           env:
+            # Every replica records into one PostgreSQL database; its URL (with the
+            # password) is a Secret, not ConfigMap, value.
+            - name: SUCTION_GRASP_DATABASE_URL
+              valueFrom:
+                secretKeyRef:
+                  name: suction-grasp-api-keys
+                  key: database-url
             - name: OMP_NUM_THREADS
               valueFrom:
                 resourceFieldRef:
@@ -129,6 +136,9 @@ spec:
             - name: api-keys
               mountPath: /etc/suction-grasp/keys
               readOnly: true
+            # Recorded depth frames (SUCTION_GRASP_DATA_DIR in configmap.yaml).
+            - name: data
+              mountPath: /var/lib/suction-grasp
       volumes:
         - name: tmp
           emptyDir:
@@ -138,3 +148,10 @@ spec:
           secret:
             secretName: suction-grasp-api-keys
             defaultMode: 0440
+            # Only the key file: the database URL reaches the process as a variable.
+            items:
+              - key: api-keys
+                path: api-keys
+        - name: data
+          persistentVolumeClaim:
+            claimName: suction-grasp-data

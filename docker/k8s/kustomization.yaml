@@ -8,6 +8,7 @@ labels:
 resources:
   - configmap.yaml
   - secret.yaml
+  - pvc.yaml
   - deployment.yaml
   - service.yaml
   - hpa.yaml

@@ -254,8 +254,8 @@ def _secret_file(manifests, deployment, container) -> tuple[str, str]:
                  secret["metadata"]["name"]]
     (mount,) = [m for m in container["volumeMounts"] if m["name"] == volume["name"]]
     assert mount["readOnly"] is True
-    (key, content), = secret["stringData"].items()
-    return f"{mount['mountPath']}/{key}", content
+    (item,) = volume["secret"]["items"]  # the key file only, not the database URL
+    return f"{mount['mountPath']}/{item['path']}", secret["stringData"][item["key"]]
 
 
 def test_configmap_settings_validate_with_the_secret_keys(
@@ -283,3 +283,33 @@ def test_secret_value_is_a_documented_placeholder(repo_root, manifests, deployme
     _, content = _secret_file(manifests, deployment, container)
     text = (repo_root / K8S_DIR / "secret.yaml").read_text(encoding="utf-8")
     assert "PLACEHOLDER" in text and "REPLACE-ME" in content
+    assert "REPLACE-ME" in manifests["Secret"]["stringData"]["database-url"]
+
+
+def test_database_url_comes_from_the_secret_and_validates(manifests, container, config,
+                                                         monkeypatch):
+    settings_class = _settings_class()
+    env = {item["name"]: item for item in container["env"]}
+    reference = env[f"{ENV_PREFIX}DATABASE_URL"]["valueFrom"]["secretKeyRef"]
+    secret = manifests["Secret"]
+    assert reference["name"] == secret["metadata"]["name"]
+    url = secret["stringData"][reference["key"]]
+    assert f"{ENV_PREFIX}DATABASE_URL" not in config, "a password does not belong in a ConfigMap"
+    for name in list(os.environ):
+        if name.startswith(ENV_PREFIX):
+            monkeypatch.delenv(name)
+    monkeypatch.setenv(f"{ENV_PREFIX}DATABASE_URL", url)
+    settings = settings_class(_env_file=None)
+    assert settings.resolved_database_url().startswith("postgresql+psycopg://")
+
+
+def test_recorded_frames_go_to_a_shared_persistent_volume(manifests, deployment, container,
+                                                        config):
+    claim = manifests["PersistentVolumeClaim"]
+    assert "ReadWriteMany" in claim["spec"]["accessModes"], "every replica mounts it"
+    volumes = {v["name"]: v for v in deployment["spec"]["template"]["spec"]["volumes"]}
+    mounts = {m["mountPath"]: m for m in container["volumeMounts"]}
+    data_dir = config[f"{ENV_PREFIX}DATA_DIR"]
+    volume = volumes[mounts[data_dir]["name"]]
+    assert volume["persistentVolumeClaim"]["claimName"] == claim["metadata"]["name"]
+    assert not mounts[data_dir].get("readOnly", False)
