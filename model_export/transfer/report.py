@@ -109,8 +109,8 @@ def _num(value: float | None, fmt: str = "{:.1f}") -> str:
 def synthetic_table(rows: list[dict]) -> str:
     head = ("| sensor | kind | policy | scenes | top-1 | within 3 | approach error, median ° "
             "| top-1 failures: background | seal (near an edge) | wrench | collision "
-            "| no grasp |")
-    lines = [head, "|---" * 12 + "|"]
+            "| no grasp | top-5 grasps on the background |")
+    lines = [head, "|---" * 13 + "|"]
     for r in rows:
         f = r["top1_failures"]
         lines.append(
@@ -118,7 +118,7 @@ def synthetic_table(rows: list[dict]) -> str:
             f"| {_pct(r['top1_success'])} | {_pct(r[f'success_within_{FALLBACK_TRIES}'])} "
             f"| {_num(r['top1_angle_error_deg_median'])} | {f['background']} "
             f"| {f['seal']} ({r['top1_seal_failures_near_edge']}) | {f['wrench']} "
-            f"| {f['collision']} | {f[NO_GRASP]} |")
+            f"| {f['collision']} | {f[NO_GRASP]} | {_pct(r['top5_background_fraction'])} |")
     return "\n".join(lines)
 
 

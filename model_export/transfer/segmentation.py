@@ -2,7 +2,8 @@
 instances of synthetic scenes.
 
 The cloud is what the predictor builds for the first policy evaluated (its own
-``PreprocessParams``); each row's true instance is that of the true surface point it
+``PreprocessParams``), and the scene model runs with the predictor's ``SceneParams``;
+each row's true instance is that of the true surface point it
 stands for (``labels.labeller.true_surface_points``: its pixel's noiseless hit, or the
 nearest true surface for flying pixels), -1 on the support. A true instance counts when
 it has at least ``MIN_TRUE_ROWS`` rows; a predicted instance matches a true one at IoU
@@ -58,6 +59,7 @@ class Segmentation:
     build_scene: Any
     preprocess_params: Any
     pictures: int
+    scene_params: Any = None
     counts: dict[tuple[str, str], list[int]] = field(default_factory=lambda: defaultdict(
         lambda: [0, 0, 0]))
     ious: dict[tuple[str, str], list[float]] = field(default_factory=lambda: defaultdict(list))
@@ -72,7 +74,8 @@ class Segmentation:
             logger.warning("service.scene is not available: no segmentation figures")
             return None
         policy, predictor = next(iter(predictors.items()))
-        return cls(build_scene, predictor.policies[policy].preprocess_params, pictures)
+        return cls(build_scene, predictor.policies[policy].preprocess_params, pictures,
+                   getattr(predictor, "scene_params", None))
 
     def add(self, item: Any, sensor: str) -> None:
         scene = item.scene
@@ -83,7 +86,8 @@ class Segmentation:
         _, _, geometry = true_surface_points(scene, item.view, cloud.points_base_m,
                                              cloud.pixels_uv)
         truth = scene.instance_of_geometry(geometry).astype(np.int64)
-        predicted = np.asarray(self.build_scene(cloud).instance_labels, np.int64)
+        predicted = np.asarray(self.build_scene(cloud, self.scene_params).instance_labels,
+                               np.int64)
         num_true, num_pred, ious = match_instances(truth, predicted)
         for key in ((sensor, scene.kind), (sensor, "all")):
             c = self.counts[key]
