@@ -50,6 +50,11 @@ class BackboneConfig(_Strict):
 
     num_points: int = Field(default=2048, gt=0)
     use_normals: bool = True
+    #: Object-context input (``service.scene.context``: offset to the instance's centre
+    #: of mass, height above the support, the instance's size, on-object flag),
+    #: concatenated to the per-point features at the stem; the exported graph then
+    #: takes a third input ``context`` (B, N, 8).
+    context_features: bool = False
     stem_widths: tuple[int, ...] = (32,)
     levels: tuple[SetAbstractionConfig, ...] = (
         SetAbstractionConfig(num_centroids=512, radii_m=(0.02, 0.04), num_samples=(16, 32),

@@ -39,7 +39,13 @@ from model_export import metrics as mx
 from model_export.config import TrainConfig
 from model_export.nets.grasp_net import GraspTrainModule
 from model_export.nets.samplers import SelectionSampler, unique_argmax
-from model_export.train_data import SceneSource, collate, draw_candidates, positive_threshold
+from model_export.train_data import (
+    SceneSource,
+    batch_context,
+    collate,
+    draw_candidates,
+    positive_threshold,
+)
 
 logger = logging.getLogger(__name__)
 
@@ -214,11 +220,12 @@ def evaluate_network(module: GraspTrainModule, cfg: TrainConfig, source: SceneSo
     for start in range(0, count, EVAL_BATCH):
         scenes = [source[i] for i in range(start, min(start + EVAL_BATCH, count))]
         batch = collate(scenes, threshold)
-        scores, samples, sample_scores = (t.numpy() for t in module.net(batch.points,
-                                                                        batch.normals))
+        context = batch_context(batch, cfg)
+        scores, samples, sample_scores = (t.numpy() for t in module.net(
+            batch.points, batch.normals, context))
         alternate_picks = None
         if isinstance(sampler, SelectionSampler):
-            features = module.net.backbone(batch.points, batch.normals)
+            features = module.net.backbone(batch.points, batch.normals, context)
             logits = sampler.logits(features)
             alternate_picks = (logits.argmax(dim=-1) if sampler.unique_at_inference
                                else unique_argmax(logits)).numpy()

@@ -36,10 +36,12 @@ import numpy as np
 import onnxruntime as ort
 import torch
 
-from model_export.nets.pointnet2 import exact_distances, lowest_index_ties
+from model_export.nets.pointnet2 import CONTEXT_CHANNELS, exact_distances, lowest_index_ties
 from service.geometry.sampling import fps_with_padding
 from service.inference.manifest import (
+    INPUT_CONTEXT,
     INPUT_NAMES,
+    INPUT_NAMES_WITH_CONTEXT,
     MANIFEST_FILE,
     MODEL_CARD_FILE,
     MODEL_FILE,
@@ -93,6 +95,8 @@ class ParityScene:
     points_m: np.ndarray
     normals: np.ndarray
     label: str
+    #: (N, 8) float32 object context (``service.scene.context``), for a graph taking it.
+    context: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -188,18 +192,23 @@ def export_graph(
     example_normals = torch.nn.functional.normalize(
         torch.randn((1, num_points, 3), generator=generator), dim=-1
     )
+    examples: tuple[torch.Tensor, ...] = (example_points, example_normals)
+    expected_inputs = INPUT_NAMES
+    if takes_context(model):
+        examples += (torch.rand((1, num_points, CONTEXT_CHANNELS), generator=generator) * 0.1,)
+        expected_inputs = INPUT_NAMES_WITH_CONTEXT
     # The exporter reports progress on stdout; keep a CLI's output to our own lines.
     with contextlib.redirect_stdout(io.StringIO()), torch.no_grad():
         try:
             program = torch.onnx.export(
                 model,
-                (example_points, example_normals),
+                examples,
                 f=None,
                 dynamo=True,
                 external_data=False,
                 optimize=optimize,
                 opset_version=EXPORT_OPSET,
-                input_names=list(INPUT_NAMES),
+                input_names=list(expected_inputs),
                 output_names=list(OUTPUT_NAMES),
                 verbose=False,
             )
@@ -209,10 +218,11 @@ def export_graph(
     session = GraspSession(onnx_bytes, SessionConfig(warmup_runs=0))
     inputs, outputs = _specs_from_session(session)
     names_in, names_out = tuple(s.name for s in inputs), tuple(s.name for s in outputs)
-    if names_in != INPUT_NAMES or names_out != OUTPUT_NAMES:
+    if names_in != expected_inputs or names_out != OUTPUT_NAMES:
         raise ExportError(
             f"exported graph has inputs {[s.name for s in inputs]} and outputs "
-            f"{[s.name for s in outputs]}; expected {list(INPUT_NAMES)} -> {list(OUTPUT_NAMES)}"
+            f"{[s.name for s in outputs]}; expected {list(expected_inputs)} -> "
+            f"{list(OUTPUT_NAMES)}"
         )
     return ExportedGraph(onnx_bytes, EXPORT_OPSET, optimize, inputs, outputs)
 
@@ -239,15 +249,22 @@ def check_parity(
         raise ParityError("no parity scenes")
     session = GraspSession(onnx_bytes, SessionConfig(warmup_runs=0))
     model.eval()
+    with_context = takes_context(model)
     worst_point = worst_sample = 0.0
     failures: list[str] = []
     for scene in scenes:
+        if with_context and scene.context is None:
+            raise ParityError(f"{scene.label}: the network takes object context; the parity "
+                              "scene has none")
+        context = scene.context if with_context else None
+        inputs = [torch.from_numpy(scene.points_m)[None], torch.from_numpy(scene.normals)[None]]
+        if context is not None:
+            inputs.append(torch.from_numpy(np.asarray(context, np.float32))[None])
         # The reference breaks neighbour and score ties as ONNX's TopK does.
         with torch.no_grad(), lowest_index_ties():
-            ref = model(torch.from_numpy(scene.points_m)[None],
-                        torch.from_numpy(scene.normals)[None])
+            ref = model(*inputs)
         ref_points, ref_idx, ref_samples = (t[0].cpu().numpy() for t in ref)
-        got = session.run(scene.points_m, scene.normals)
+        got = session.run(scene.points_m, scene.normals, context)
         for label, array in (("torch", ref_points), ("torch", ref_samples),
                              ("onnxruntime", got.point_scores), ("onnxruntime", got.sample_scores)):
             if not np.all(np.isfinite(array)):
@@ -343,7 +360,7 @@ def synthetic_scene(rng: np.random.Generator, num_points: int, label: str) -> Pa
     Noise on the points (not on the normals) keeps FPS and the network away from the
     exact ties a perfect grid would create.
     """
-    parts_p, parts_n = [], []
+    parts_p, parts_n, parts_c = [], [], []
     table_count = _SYNTH_POINTS_PER_SCENE // 2
     table = np.column_stack([
         rng.uniform(-_TABLE_HALF_EXTENT_M, _TABLE_HALF_EXTENT_M, (table_count, 2)),
@@ -351,22 +368,32 @@ def synthetic_scene(rng: np.random.Generator, num_points: int, label: str) -> Pa
     ])
     parts_p.append(table)
     parts_n.append(np.tile([0.0, 0.0, 1.0], (table_count, 1)))
+    parts_c.append(np.zeros((table_count, CONTEXT_CHANNELS)))
     num_objects = int(rng.integers(1, _SYNTH_MAX_OBJECTS + 1))
     per_object = (_SYNTH_POINTS_PER_SCENE - table_count) // num_objects
     for _ in range(num_objects):
         xy = rng.uniform(-0.6, 0.6, 2) * _TABLE_HALF_EXTENT_M
         if rng.random() < 0.5:
             half = rng.uniform(*_SYNTH_BOX_HALF_M, 3)
-            p, n = _sample_box_faces(rng, np.array([xy[0], xy[1], half[2]]), half, per_object)
+            centre = np.array([xy[0], xy[1], half[2]])
+            p, n = _sample_box_faces(rng, centre, half, per_object)
+            size = np.array([*sorted(2 * half[:2], reverse=True), 2 * half[2]])
         else:
             radius = float(rng.uniform(*_SYNTH_BALL_RADIUS_M))
-            p, n = _sample_ball_cap(rng, np.array([xy[0], xy[1], radius]), radius, per_object)
+            centre = np.array([xy[0], xy[1], radius])
+            p, n = _sample_ball_cap(rng, centre, radius, per_object)
+            size = np.array([2 * radius, 2 * radius, 2 * radius])
         parts_p.append(p)
         parts_n.append(n)
+        # The object context from the shape's truth (layout of service.scene.context).
+        parts_c.append(np.column_stack([centre - p, p[:, 2], np.tile(size, (len(p), 1)),
+                                        np.ones(len(p))]))
     points = np.concatenate(parts_p) + rng.normal(0.0, _SYNTH_NOISE_M, (sum(map(len, parts_p)), 3))
     normals = np.concatenate(parts_n)
+    context = np.concatenate(parts_c)
     order = fps_with_padding(points, num_points, rng)
-    return ParityScene(points[order].astype(np.float32), normals[order].astype(np.float32), label)
+    return ParityScene(points[order].astype(np.float32), normals[order].astype(np.float32), label,
+                       context[order].astype(np.float32))
 
 
 def synthetic_scenes(num_points: int, count: int = DEFAULT_PARITY_SCENES,
@@ -396,7 +423,10 @@ def scenes_from_records(records: Iterable[Any], num_points: int, count: int = DE
         order = (np.arange(num_points) if points.shape[0] == num_points
                  else fps_with_padding(points, num_points, rng))
         label = str(getattr(record, "scene_id", f"record-{index}"))
-        scenes.append(ParityScene(points[order], normals[order], label))
+        context = getattr(record, "context", None)
+        if context is not None:
+            context = np.asarray(context, dtype=np.float32)[order]
+        scenes.append(ParityScene(points[order], normals[order], label, context))
     return scenes
 
 
@@ -442,7 +472,23 @@ def build_manifest(graph: ExportedGraph, parity: ParityReport, info: ExportInput
         exporter={"dynamo": True, "optimized": graph.optimized, "single_file": True,
                   "candidates": info.candidates, "exact_distances": graph.exact_distances},
         training=info.training,
+        context=(context_description() if any(s.name == INPUT_CONTEXT for s in graph.inputs)
+                 else None),
     )
+
+
+def takes_context(model: torch.nn.Module) -> bool:
+    """Whether ``model`` (a ``GraspNet``) takes the object-context input."""
+    return bool(getattr(model, "uses_context", False))
+
+
+def context_description() -> dict[str, Any]:
+    """The manifest's ``context`` entry: which object-context features the graph takes."""
+    from service.scene.context import CONTEXT_CHANNELS as CHANNELS
+    from service.scene.context import CONTEXT_NAMES, CONTEXT_VERSION
+
+    return {"version": CONTEXT_VERSION, "channels": CHANNELS, "names": list(CONTEXT_NAMES),
+            "source": "service.scene.context.object_context"}
 
 
 def _fmt(value: Any) -> str:
@@ -470,7 +516,11 @@ def render_model_card(manifest: Manifest, dataset_description: str) -> str:
         f"- sha256 of `{manifest.file}`: `{manifest.sha256}`",
         f"- exported: {manifest.created} (torch {manifest.torch_version}, ONNX opset "
         f"{manifest.opset}, onnxruntime {manifest.onnxruntime_version})",
-        f"- input: {manifest.num_points} points with normals, base frame, farthest-point order",
+        f"- input: {manifest.num_points} points with normals"
+        + (", and each point's object context (offset to its object's estimated centre of "
+           "mass, height above the support, object size, on-object flag)"
+           if manifest.takes_context else "")
+        + ", base frame, farthest-point order",
         f"- output: a score in [0, 1] per point and {manifest.num_samples} candidates ("
         + ("the best-scored points" if best_scored else "the sampler's picks") + ")",
         "",

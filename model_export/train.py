@@ -44,6 +44,7 @@ from model_export.plots import plot_loss_curves, plot_precision_recall
 from model_export.train_data import (
     CachedPoints,
     SceneSource,
+    batch_context,
     collate,
     open_source,
     positive_threshold,
@@ -301,7 +302,8 @@ def train(cfg: TrainConfig, resume: str | Path | None = None,
                 int(step_rng(cfg.seed, step, rank, NOISE_STREAM).integers(2**62)))
             noise = torch.rand(cfg.batch_size, cfg.selection.num_samples, n_points,
                                generator=gen) * gamma
-        outputs = model(batch.points, batch.normals, noise, batch.candidates)
+        outputs = model(batch.points, batch.normals, noise, batch.candidates,
+                        context=batch_context(batch, cfg))
         loss, terms = total_loss(outputs, batch.quality, batch.labels, cfg,
                                  batch.candidate_labels, batch.com_offset, batch.com_mask)
         optimizer.zero_grad(set_to_none=True)

@@ -19,6 +19,7 @@ from torch import Tensor
 
 from model_export.config import DataConfig, TrainConfig
 from service.geometry.sampling import farthest_point_sampling
+from service.scene.context import rotate_context
 
 #: Label threshold when a source's card gives none (METHOD.md §7 leaves it to us).
 DEFAULT_POSITIVE_THRESHOLD = 0.5
@@ -67,6 +68,9 @@ class SceneBatch(NamedTuple):
     #: None when no scene of the batch does.
     com_offset: Tensor | None = None
     com_mask: Tensor | None = None
+    #: Object-context features of each point (B, N, 8) (``service.scene.context``), the
+    #: offset channels rotated with the points; None unless every scene records them.
+    context: Tensor | None = None
 
 
 def rotation_z(angle_rad: float) -> np.ndarray:
@@ -113,6 +117,12 @@ def point_com_targets(points: np.ndarray, instance_ids: np.ndarray,
     return offset, mask
 
 
+def scene_context(scene: SceneLike) -> np.ndarray | None:
+    """The scene's recorded object context (N, 8) float32, or None."""
+    context = getattr(scene, "context", None)
+    return None if context is None else np.asarray(context, dtype=np.float32)
+
+
 def collate(scenes: Sequence[SceneLike], threshold: float, rng: np.random.Generator | None = None,
             data: DataConfig | None = None, num_candidates: int = 0) -> SceneBatch:
     """Stack scenes into a ``SceneBatch``; with ``rng`` and ``data``, augment (rotation
@@ -121,9 +131,11 @@ def collate(scenes: Sequence[SceneLike], threshold: float, rng: np.random.Genera
     points, so the offsets stay those of the augmented cloud."""
     points, normals, quality, labels, cands = [], [], [], [], []
     offsets, offset_masks, any_com = [], [], False
+    contexts: list[np.ndarray | None] = []
     for scene in scenes:
         p = np.asarray(scene.points_base_m, dtype=np.float32)
         n = np.asarray(scene.normals_base, dtype=np.float32)
+        ctx = scene_context(scene)
         coms = centres_of_mass(scene)
         any_com |= coms is not None
         if rng is not None and data is not None:
@@ -134,8 +146,12 @@ def collate(scenes: Sequence[SceneLike], threshold: float, rng: np.random.Genera
                 n = n @ rot.T
                 if coms is not None:
                     coms = (coms - centre) @ rot.T + centre
+                if ctx is not None:
+                    # The offsets to the centres of mass are vectors: they turn too.
+                    ctx = rotate_context(ctx, rot)
             if data.augment_jitter_m > 0:
                 p = p + rng.normal(0.0, data.augment_jitter_m, p.shape).astype(np.float32)
+        contexts.append(ctx)
         offset, offset_mask = point_com_targets(p, scene.instance_ids, coms)
         offsets.append(offset)
         offset_masks.append(offset_mask)
@@ -156,9 +172,24 @@ def collate(scenes: Sequence[SceneLike], threshold: float, rng: np.random.Genera
     if any_com:
         com_offset = torch.from_numpy(np.stack(offsets))
         com_mask = torch.from_numpy(np.stack(offset_masks))
+    context = None
+    if contexts and all(c is not None for c in contexts):
+        context = torch.from_numpy(np.stack(contexts).astype(np.float32, copy=False))
     return SceneBatch(torch.from_numpy(np.stack(points)), torch.from_numpy(np.stack(normals)),
                       torch.from_numpy(np.stack(quality)), labels_t, candidates, candidate_labels,
-                      com_offset, com_mask)
+                      com_offset, com_mask, context)
+
+
+def batch_context(batch: SceneBatch, cfg: TrainConfig) -> Tensor | None:
+    """The batch's object context when the network takes it (else None); a dataset
+    without it cannot train such a network."""
+    if not cfg.backbone.context_features:
+        return None
+    if batch.context is None:
+        raise ValueError("backbone.context_features is on, but the scenes carry no object "
+                         "context: synthesise the data with a generator that stores it "
+                         "(docs/DATASET.md, field `context`)")
+    return batch.context
 
 
 def stream_indices(step: int, rank: int, world_size: int, batch_size: int, num_items: int,
@@ -210,6 +241,7 @@ class ProceduralScene:
     instance_ids: np.ndarray
     scene_id: str
     meta: dict = field(default_factory=dict)
+    context: np.ndarray | None = None
 
 
 def procedural_box_scene(num_points: int, seed: int, index: int) -> ProceduralScene:
@@ -265,16 +297,27 @@ def procedural_box_scene(num_points: int, seed: int, index: int) -> ProceduralSc
     order = farthest_point_sampling(points, num_points, start_index=int(rng.integers(len(points))))
     noisy = true_normals + rng.normal(0.0, NORMAL_NOISE, true_normals.shape).astype(np.float32)
     noisy /= np.linalg.norm(noisy, axis=1, keepdims=True)
+    instance_ids = np.concatenate(inst).astype(np.int16)[order]
+    com = np.array([centre_xy[0], centre_xy[1], sz / 2], dtype=np.float32)
+    # The object context from the box's truth (the data engine's comes from the scene
+    # model): offset to the centre, height, footprint (larger side first), height, flag.
+    context = np.zeros((num_points, 8), np.float32)
+    on = instance_ids >= 0
+    context[on, 0:3] = com - points[order][on]
+    context[on, 3] = points[order][on, 2]
+    context[on, 4:7] = (max(sx, sy), min(sx, sy), sz)
+    context[on, 7] = 1.0
     return ProceduralScene(
         points_base_m=points[order], normals_base=noisy[order].astype(np.float32),
         true_normals_base=true_normals[order],
         quality=np.concatenate(qual).astype(np.float32)[order],
         collision=np.zeros(num_points, dtype=bool),
-        instance_ids=np.concatenate(inst).astype(np.int16)[order],
+        instance_ids=instance_ids,
         scene_id=f"procedural-{seed}-{index}",
         meta={"box_size_m": [float(sx), float(sy), float(sz)],
               # A solid box of uniform density: its centre, half-way up.
               "com_base_m": [[float(centre_xy[0]), float(centre_xy[1]), float(sz / 2)]]},
+        context=context,
     )
 
 
@@ -312,6 +355,7 @@ class SlimScene:
     instance_ids: np.ndarray
     scene_id: str
     com_base_m: np.ndarray | None = None
+    context: np.ndarray | None = None
 
 
 class CachedPoints:
@@ -336,7 +380,7 @@ class CachedPoints:
         slim = SlimScene(np.asarray(scene.points_base_m), np.asarray(scene.normals_base),
                          np.asarray(scene.quality), np.asarray(scene.collision),
                          np.asarray(scene.instance_ids), scene.scene_id,
-                         centres_of_mass(scene))
+                         centres_of_mass(scene), scene_context(scene))
         if len(self._cache) < self.capacity:
             self._cache[i] = slim
         return slim

@@ -23,12 +23,14 @@ from model_export.render.sensor import DEPTH_UNIT_M, SensorModel, apply_sensor_m
 from model_export.scenes.cameras import SENSOR_PRESETS, SensorPreset
 from model_export.scenes.scene import Scene, make_scene
 from service.geometry.preprocess import PreprocessParams, preprocess, sample_network_input
+from service.scene import SceneParams, build_scene
+from service.scene.context import CONTEXT_VERSION, object_context
 from service.types import DEFAULT_CUP_RADIUS_M
 
 logger = logging.getLogger(__name__)
 
 #: Version of the generator; bump when the data it makes changes meaning.
-GENERATOR_VERSION = "1.0.0"
+GENERATOR_VERSION = "1.1.0"
 #: Attempts per scene before giving up (an attempt fails when the camera sees too few
 #: points of the workspace, e.g. looking past the objects).
 MAX_ATTEMPTS = 8
@@ -53,6 +55,9 @@ class SynthConfig:
     scenes_per_shard: int = 64
     #: Image width to scale every sensor preset to (None = native); for fast tests.
     image_width: int | None = None
+    #: Store each input point's object context (``service.scene.context``, from the
+    #: service's scene model of the same frame) as the records' ``context``.
+    context: bool = True
 
     def presets(self) -> tuple[SensorPreset, ...]:
         if self.image_width is None:
@@ -149,6 +154,14 @@ class SceneGenerator:
         )
         if int(np.sum(labels.instance_ids >= 0)) < MIN_OBJECT_POINTS:
             return None, "too few points on objects"
+        context = None
+        scene_instances = None
+        if cfg.context:
+            # The service's scene model of the same frame and cloud, as serving builds it.
+            model = build_scene(cloud, SceneParams())
+            context = object_context(cloud.points_cam_m, idx, model,
+                                     np.asarray(cloud.T_base_cam, np.float64)[:3, :3])
+            scene_instances = len(model.instances)
         meta = {
             "split": split_name,
             "index": int(index),
@@ -164,6 +177,9 @@ class SceneGenerator:
             "support_top_z_m": scene.support_top_z_m,
             "cloud_points": len(cloud),
         }
+        if context is not None:
+            meta["context_version"] = CONTEXT_VERSION
+            meta["scene_model_instances"] = scene_instances
         record = SceneRecord(
             depth_mm=depth_mm,
             K=scene.intrinsics.K,
@@ -180,5 +196,6 @@ class SceneGenerator:
             object_ids=[o.asset.object_id for o in scene.objects],
             scene_id=sid,
             meta=meta,
+            context=context,
         )
         return record, ""

@@ -10,6 +10,7 @@ import numpy as np
 
 from model_export.dataset.card import CARD_FILE, build_card
 from model_export.dataset.record import IMAGE_FIELDS, POINT_FIELDS, SceneRecord
+from model_export.dataset.shards import optional_arrays
 from model_export.dataset.splits import SPLITS
 
 #: Open shard files kept per dataset object.
@@ -71,6 +72,7 @@ class ShardDataset:
         path, j = self._index[i]
         npz, scenes = self._npz(path)
         arrays = {name: npz[f"{j:04d}/{name}"] for name in (*IMAGE_FIELDS, *POINT_FIELDS)}
+        arrays.update(optional_arrays(npz, j))
         scene = scenes[j]
         return SceneRecord(
             **arrays, object_ids=list(scene["object_ids"]), scene_id=scene["scene_id"],

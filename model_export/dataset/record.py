@@ -21,6 +21,11 @@ POINT_FIELDS: dict[str, tuple[np.dtype, tuple[int, ...]]] = {
     "true_normals_base": (np.dtype(np.float32), (3,)),
     "instance_ids": (np.dtype(np.int16), ()),
 }
+#: Per-point fields a record may lack (datasets made before they existed): the object
+#: context of each input point (``service.scene.context.object_context``).
+OPTIONAL_POINT_FIELDS: dict[str, tuple[np.dtype, tuple[int, ...]]] = {
+    "context": (np.dtype(np.float32), (8,)),
+}
 #: Per-scene array fields other than the per-point ones.
 IMAGE_FIELDS: dict[str, tuple[np.dtype, tuple[int, ...] | None]] = {
     "depth_mm": (np.dtype(np.uint16), None),
@@ -50,6 +55,8 @@ class SceneRecord:
         object_ids: the catalogue id of each instance.
         scene_id: ``"<seed>-<index>"``, unique in a dataset.
         meta: the scene's generation details (kind, support, sensor, camera...).
+        context: (N, 8) float32 object-context features of each point
+            (``service.scene.context``), or None in datasets made without them.
     """
 
     depth_mm: np.ndarray
@@ -67,6 +74,7 @@ class SceneRecord:
     object_ids: list[str]
     scene_id: str
     meta: dict = field(default_factory=dict)
+    context: np.ndarray | None = None
 
     @property
     def num_points(self) -> int:
@@ -79,6 +87,10 @@ class SceneRecord:
             a = getattr(self, name)
             if a.dtype != dtype or a.shape != (n, *tail):
                 raise ValueError(f"{name}: expected {dtype} {(n, *tail)}, got {a.dtype} {a.shape}")
+        for name, (dtype, tail) in OPTIONAL_POINT_FIELDS.items():
+            a = getattr(self, name)
+            if a is not None and (a.dtype != dtype or a.shape != (n, *tail)):
+                raise ValueError(f"{name}: expected {dtype} {(n, *tail)}, got {a.dtype} {a.shape}")
         for name, (dtype, shape) in IMAGE_FIELDS.items():
             a = getattr(self, name)
             if a.dtype != dtype or (shape is not None and a.shape != shape):
@@ -89,5 +101,9 @@ class SceneRecord:
             raise ValueError("instance id beyond object_ids")
 
     def array_fields(self) -> dict[str, np.ndarray]:
-        return {f.name: getattr(self, f.name) for f in fields(self) if f.name in POINT_FIELDS
-                or f.name in IMAGE_FIELDS}
+        out = {f.name: getattr(self, f.name) for f in fields(self) if f.name in POINT_FIELDS
+               or f.name in IMAGE_FIELDS}
+        for name in OPTIONAL_POINT_FIELDS:
+            if getattr(self, name) is not None:
+                out[name] = getattr(self, name)
+        return out

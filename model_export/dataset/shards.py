@@ -17,7 +17,12 @@ from pathlib import Path
 
 import numpy as np
 
-from model_export.dataset.record import IMAGE_FIELDS, POINT_FIELDS, SceneRecord
+from model_export.dataset.record import (
+    IMAGE_FIELDS,
+    OPTIONAL_POINT_FIELDS,
+    POINT_FIELDS,
+    SceneRecord,
+)
 
 #: Zip timestamp of every member (the zip format's epoch).
 _ZIP_EPOCH = (1980, 1, 1, 0, 0, 0)
@@ -55,10 +60,18 @@ def write_shard(path: Path, records: list[SceneRecord]) -> Path:
         for j, record in enumerate(records):
             record.validate()
             arrays = record.array_fields()
-            for name in _FIELDS:
-                zf.writestr(_member(f"{j:04d}/{name}.npy"), _npy_bytes(arrays[name]))
+            for name in (*_FIELDS, *OPTIONAL_POINT_FIELDS):
+                if name in arrays:
+                    zf.writestr(_member(f"{j:04d}/{name}.npy"), _npy_bytes(arrays[name]))
     tmp.replace(path)
     return path
+
+
+def optional_arrays(npz, j: int) -> dict[str, np.ndarray]:
+    """The optional per-point fields (``OPTIONAL_POINT_FIELDS``) scene ``j`` of an open
+    shard holds."""
+    return {name: npz[f"{j:04d}/{name}"] for name in OPTIONAL_POINT_FIELDS
+            if f"{j:04d}/{name}" in npz.files}
 
 
 def read_shard_meta(path: Path) -> list[dict]:
@@ -74,6 +87,7 @@ def read_shard(path: Path) -> list[SceneRecord]:
         scenes = json.loads(npz["meta"].tobytes().decode("utf-8"))["scenes"]
         for j, scene in enumerate(scenes):
             arrays = {name: npz[f"{j:04d}/{name}"] for name in _FIELDS}
+            arrays.update(optional_arrays(npz, j))
             records.append(
                 SceneRecord(
                     **arrays,

@@ -38,6 +38,7 @@ from model_export.dataset.splits import (
 from model_export.labels.labeller import GRAVITY_BASE
 from model_export.objects.catalog import ObjectCatalog
 from model_export.objects.meshes import available_real_meshes
+from service.scene.context import CONTEXT_VERSION
 
 logger = logging.getLogger(__name__)
 
@@ -90,6 +91,7 @@ def settings_of(config: SynthConfig, split: ObjectSplit) -> dict:
         "held_out_families": list(split.held_out_families),
         "scenes_per_shard": config.scenes_per_shard,
         "image_width": config.image_width,
+        "context_version": CONTEXT_VERSION if config.context else None,
         "objects_per_split": {s: len(split.pool(s)) for s in SPLITS},
         "sensor_presets": [p.name for p in config.presets()],
         "label_model": {

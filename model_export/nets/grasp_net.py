@@ -4,7 +4,9 @@
 Export contract (the ONNX export and the service's learned policy rely on it):
 
     GraspNet.eval().forward(points (B, N, 3) float32, raw base-frame metres, in
-                            farthest-point order; normals (B, N, 3) float32)
+                            farthest-point order; normals (B, N, 3) float32;
+                            with backbone.context_features, context (B, N, 8) float32,
+                            service.scene.context.object_context of the same points)
       -> point_scores  (B, N) float32 in [0, 1], P(graspable) of every point
          sample_indices (B, M) int64 into N, the sampler's picks (sampler "none":
                         the M best-scored points, best first)
@@ -47,8 +49,14 @@ class GraspNet(nn.Module):
     def from_config(cls, cfg: TrainConfig) -> GraspNet:
         return cls(cfg)
 
-    def forward(self, points: Tensor, normals: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        features = self.backbone(points, normals)
+    @property
+    def uses_context(self) -> bool:
+        """Whether the graph takes the object-context input (a third input)."""
+        return self.backbone.use_context
+
+    def forward(self, points: Tensor, normals: Tensor, context: Tensor | None = None
+                ) -> tuple[Tensor, Tensor, Tensor]:
+        features = self.backbone(points, normals, context)
         point_scores = positive_probability(self.classifier(features))
         if isinstance(self.sampler, SelectionSampler):
             sample_indices = self.sampler.indices(features)
@@ -133,13 +141,15 @@ class GraspTrainModule(nn.Module):
         return self
 
     def forward(self, points: Tensor, normals: Tensor, selection_noise: Tensor | None = None,
-                candidates: Tensor | None = None) -> TrainOutputs:
+                candidates: Tensor | None = None, context: Tensor | None = None
+                ) -> TrainOutputs:
         """points, normals (B, N, 3); selection_noise (B, M, N) or None; candidates
-        (B, C) int64 for the single-point scorer or None."""
+        (B, C) int64 for the single-point scorer or None; context (B, N, 8) or None
+        (required when the backbone takes it)."""
         net = self.net
         xyz = centre_cloud(points)
         with torch.set_grad_enabled(torch.is_grad_enabled() and "backbone" not in self.frozen):
-            features = net.backbone(points, normals)
+            features = net.backbone(points, normals, context)
         logits = net.classifier(features)
         weights = index = sample_xyz = sample_logits = generated = t2 = None
         if isinstance(net.sampler, SelectionSampler):

@@ -303,6 +303,12 @@ class FeaturePropagation(nn.Module):
         return self.mlp(torch.cat([interpolated, fine_features], dim=-1))
 
 
+#: Number of object-context channels (``service.scene.context.CONTEXT_CHANNELS``).
+CONTEXT_CHANNELS = 8
+#: The context's metres are multiplied by this at the stem (decimetres: O(1) values).
+CONTEXT_INPUT_SCALE = 10.0
+
+
 def centre_cloud(points: Tensor) -> Tensor:
     """Subtract each cloud's mean: (B, N, 3) -> (B, N, 3)."""
     return points - points.mean(dim=1, keepdim=True)
@@ -313,13 +319,17 @@ class PointNet2Backbone(nn.Module):
 
     forward(points (B, N, 3) raw metres, in farthest-point order; normals (B, N, 3))
         -> per-point features (B, N, F) float32, F = ``out_channels``.
-    The normals are ignored when ``use_normals`` is False (the ablation).
+    The normals are ignored when ``use_normals`` is False (the ablation). With
+    ``context_features`` a third input, context (B, N, 8) in metres (and a 0/1 flag),
+    joins the stem's input, scaled by ``CONTEXT_INPUT_SCALE``.
     """
 
     def __init__(self, cfg: BackboneConfig) -> None:
         super().__init__()
         self.use_normals = cfg.use_normals
-        stem_in = 6 if cfg.use_normals else 3
+        self.use_context = cfg.context_features
+        stem_in = (6 if cfg.use_normals else 3) + (CONTEXT_CHANNELS if cfg.context_features
+                                                    else 0)
         self.stem = SharedMLP(stem_in, cfg.stem_widths)
         self.levels = nn.ModuleList()
         channels = [self.stem.out_channels]
@@ -336,9 +346,15 @@ class PointNet2Backbone(nn.Module):
             coarse = fp.out_channels
         self.out_channels = coarse
 
-    def forward(self, points: Tensor, normals: Tensor) -> Tensor:
+    def forward(self, points: Tensor, normals: Tensor, context: Tensor | None = None) -> Tensor:
         xyz = centre_cloud(points)
-        stem_in = torch.cat([xyz, normals], dim=-1) if self.use_normals else xyz
+        parts = [xyz, normals] if self.use_normals else [xyz]
+        if self.use_context:
+            if context is None:
+                raise ValueError("this backbone takes an object-context input (B, N, "
+                                 f"{CONTEXT_CHANNELS}); none was given")
+            parts.append(context * CONTEXT_INPUT_SCALE)
+        stem_in = torch.cat(parts, dim=-1) if len(parts) > 1 else xyz
         xyz_levels = [xyz]
         feature_levels = [self.stem(stem_in)]
         for level in self.levels:

@@ -39,7 +39,11 @@ INPUT_NORMALS = "normals"
 OUTPUT_POINT_SCORES = "point_scores"
 OUTPUT_SAMPLE_INDICES = "sample_indices"
 OUTPUT_SAMPLE_SCORES = "sample_scores"
+#: Optional third input of a network trained with object context (B, N, C) float32:
+#: ``service.scene.context.object_context`` of the same points.
+INPUT_CONTEXT = "context"
 INPUT_NAMES = (INPUT_POINTS, INPUT_NORMALS)
+INPUT_NAMES_WITH_CONTEXT = (INPUT_POINTS, INPUT_NORMALS, INPUT_CONTEXT)
 OUTPUT_NAMES = (OUTPUT_POINT_SCORES, OUTPUT_SAMPLE_INDICES, OUTPUT_SAMPLE_SCORES)
 
 _HASH_CHUNK_BYTES = 1 << 20
@@ -132,9 +136,23 @@ class Manifest(_Strict):
     training: dict[str, Any] = Field(
         default_factory=dict, description="Checkpoint facts: steps, epochs, wall time."
     )
+    context: dict[str, Any] | None = Field(
+        default=None, description="The object-context input, when the graph takes one: "
+        "its definition's version, channel count and channel names "
+        "(service.scene.context)."
+    )
+
+    @property
+    def takes_context(self) -> bool:
+        """Whether the graph declares the third input ``context``."""
+        return any(spec.name == INPUT_CONTEXT for spec in self.inputs)
 
     def to_json(self) -> str:
-        return json.dumps(self.model_dump(mode="json"), indent=2, sort_keys=True) + "\n"
+        data = self.model_dump(mode="json")
+        if data.get("context") is None:
+            # A graph without context writes the same manifest as before the field existed.
+            data.pop("context", None)
+        return json.dumps(data, indent=2, sort_keys=True) + "\n"
 
     @classmethod
     def from_json(cls, text: str) -> Manifest:
@@ -214,11 +232,15 @@ def verify_signature(manifest: Manifest, session: GraspSession) -> None:
                 )
     names_in = tuple(s.name for s in manifest.inputs)
     names_out = tuple(s.name for s in manifest.outputs)
-    if names_in != INPUT_NAMES or names_out != OUTPUT_NAMES:
+    if names_in not in (INPUT_NAMES, INPUT_NAMES_WITH_CONTEXT) or names_out != OUTPUT_NAMES:
         problems.append(
-            f"the service runs graphs with inputs {list(INPUT_NAMES)} and outputs "
-            f"{list(OUTPUT_NAMES)}; manifest has {list(names_in)} -> {list(names_out)}"
+            f"the service runs graphs with inputs {list(INPUT_NAMES)} (or "
+            f"{list(INPUT_NAMES_WITH_CONTEXT)}) and outputs {list(OUTPUT_NAMES)}; manifest "
+            f"has {list(names_in)} -> {list(names_out)}"
         )
+    if names_in == INPUT_NAMES_WITH_CONTEXT and manifest.context is None:
+        problems.append("the graph takes a context input, but the manifest does not say "
+                        "which (its 'context' entry is missing)")
     if problems:
         raise SignatureMismatchError("; ".join(problems))
 

@@ -91,7 +91,8 @@ class GraspSession:
     """A CPU onnxruntime session for a network ``(points, normals) -> NetOutput``.
 
     ``model`` is the serialised ONNX model (bytes) or a path to it. The graph must take
-    two float32 inputs of shape (1, N, 3), points then normals, and return point scores
+    two float32 inputs of shape (1, N, 3), points then normals (a network trained with
+    object context takes a third, ``context`` (1, N, C)), and return point scores
     (1, N), sample indices (1, M) int64 and sample scores (1, M); ``load_bundle`` checks
     that against the manifest before a session is used.
     """
@@ -107,17 +108,33 @@ class GraspSession:
         self._input_names = [s.name for s in self.inputs]
         self._output_names = [s.name for s in self.outputs]
 
-    def run(self, points_m: np.ndarray, normals: np.ndarray) -> NetOutput:
+    @property
+    def context_channels(self) -> int | None:
+        """Channels of the graph's third input (object context), or None without one."""
+        if len(self.inputs) < 3:
+            return None
+        last = self.inputs[2].shape[-1]
+        return int(last) if isinstance(last, int) else None
+
+    def run(self, points_m: np.ndarray, normals: np.ndarray,
+            context: np.ndarray | None = None) -> NetOutput:
         """Score one cloud.
 
         ``points_m`` (N, 3) float32 metres in the frame the model was trained in (the
         base frame), in farthest-point order; ``normals`` (N, 3) float32 unit vectors,
-        same frame. Returns the network's outputs without the batch dimension.
+        same frame; ``context`` (N, C) float32, required by (and only given to) a graph
+        with a third input. Returns the network's outputs without the batch dimension.
         """
         feeds = {
             self._input_names[0]: np.ascontiguousarray(points_m, dtype=np.float32)[None],
             self._input_names[1]: np.ascontiguousarray(normals, dtype=np.float32)[None],
         }
+        if len(self._input_names) > 2:
+            if context is None:
+                raise ValueError(f"this graph takes a {self._input_names[2]!r} input")
+            feeds[self._input_names[2]] = np.ascontiguousarray(context, np.float32)[None]
+        elif context is not None:
+            raise ValueError("this graph takes no context input")
         point_scores, sample_indices, sample_scores = self._session.run(self._output_names, feeds)
         return NetOutput(point_scores[0], sample_indices[0].astype(np.int64, copy=False),
                          sample_scores[0])
@@ -131,6 +148,8 @@ class GraspSession:
         elapsed_ms = 0.0
         for _ in range(self.config.warmup_runs):
             start = time.perf_counter()
-            self.run(points_m.astype(np.float32), normals.astype(np.float32))
+            context = (None if self.context_channels is None
+                       else np.zeros((num_points, self.context_channels), np.float32))
+            self.run(points_m.astype(np.float32), normals.astype(np.float32), context)
             elapsed_ms = (time.perf_counter() - start) * 1e3
         return elapsed_ms

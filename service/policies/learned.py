@@ -14,7 +14,10 @@ instances; the whole cloud when it found none), so walls, a tote's rim and backg
 never reach it. The network was trained in a base frame whose +z points up. When a
 request gives no ``camera_to_base`` the cloud is in the camera frame, so the policy
 rotates the network input so that the scene model's up is +z. The rotation changes
-what the network sees, not which points it returns.
+what the network sees, not which points it returns. A model whose manifest declares the
+``context`` input also gets each input point's object context
+(``service.scene.context.object_context``: offset to its instance's estimated centre of
+mass, height above the support, the instance's size), in the same network frame.
 """
 
 from __future__ import annotations
@@ -31,6 +34,7 @@ from service.geometry.sampling import fps_with_padding
 from service.inference.manifest import ModelBundle
 from service.policies import PolicyCandidates
 from service.scene import Scene, build_scene
+from service.scene.context import object_context
 from service.types import ModelIdentity
 
 logger = logging.getLogger(__name__)
@@ -159,6 +163,8 @@ class LearnedPolicy:
             serving = replace(serving, pixel_stride=self.fast_path.pixel_stride)
         self.preprocess_params = serving
         self.num_points = manifest.num_points
+        #: The graph takes the object-context input (declared in the manifest).
+        self.takes_context = manifest.takes_context
         self.cup_radius_m = manifest.cup_radius_m
         self.positive_threshold = manifest.positive_threshold
         self.identity = ModelIdentity(manifest.name, manifest.version, manifest.sha256)
@@ -228,7 +234,11 @@ class LearnedPolicy:
         points_m = (cloud.points_base_m[input_rows] if cloud.frame == "base"
                     else cloud.points_cam_m[input_rows] @ R_net_cam.T)
         normals = normals_cam @ R_net_cam.T
-        output = self.bundle.session.run(points_m, normals)
+        # A network trained with object context gets it for the same points and frame,
+        # from the same scene model the data engine used.
+        context = (object_context(cloud.points_cam_m, input_rows, scene, R_net_cam)
+                   if self.takes_context else None)
+        output = self.bundle.session.run(points_m, normals, context)
         timings["inference"] = (time.perf_counter() - start) * 1e3
 
         # The sampler's picks, then every other input point with the classifier's score:
