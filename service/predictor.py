@@ -152,6 +152,7 @@ class Predictor:
                 cloud, scene, np.asarray(result.indices), np.asarray(result.scores),
                 getattr(result, "normals_cam", None),
                 float(cup_radius or DEFAULT_CUP_RADIUS_M), self.verify_params,
+                exclude=params.exclude,
             )
             warnings.extend(verified.warnings)
             timings["verify"] = _ms(start)
@@ -170,6 +171,7 @@ class Predictor:
             num_points=num_points,
             timings_ms=timings,
             warnings=warnings,
+            scene=scene,
         )
 
     def _postprocess(

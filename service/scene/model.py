@@ -60,6 +60,8 @@ WARN_NOTHING_ON_SUPPORT = (
 )
 
 _CAMERA_UP = np.array([0.0, -1.0, 0.0])
+#: Support inliers the extent's convex hull is computed from at most.
+HULL_SUBSAMPLE = 1500
 #: Grazing-angle cap of the link reach: up to 1 / 0.25 = 4 times the straight-on reach.
 MIN_SLANT_COS = 0.25
 _BASE_UP = np.array([0.0, 0.0, 1.0])
@@ -77,7 +79,7 @@ class SceneParams:
     #: A plane with more than this fraction of the frame beneath it is not a support.
     support_max_below_fraction: float = 0.05
     ransac_iterations: int = 256
-    ransac_subsample: int = 3000
+    ransac_subsample: int = 2000
     #: Without extrinsics, planes with at least this share of the best one's inliers
     #: compete on how much their normal points toward image-up.
     support_compete_fraction: float = 0.5
@@ -104,6 +106,7 @@ class SceneParams:
     wall_min_span_m: float = 0.15
     wall_distance_m: float = 0.012
     max_walls: int = 4
+    wall_ransac_iterations: int = 128
     #: Neighbours whose normals are unknown (next to a hole or an edge) are linked only
     #: when closer than this many grid spacings.
     link_spacings_unknown: float = 1.5
@@ -292,6 +295,9 @@ class _Extent:
     def __init__(self, inliers_2d: np.ndarray, margin_m: float) -> None:
         self.equations: np.ndarray | None = None
         self.margin_m = margin_m
+        if len(inliers_2d) > HULL_SUBSAMPLE:
+            # The hull of a regular subsample: the extent to within a grid cell or two.
+            inliers_2d = inliers_2d[:: len(inliers_2d) // HULL_SUBSAMPLE + 1]
         if len(inliers_2d) >= 3:
             try:
                 self.equations = ConvexHull(inliers_2d).equations
@@ -299,10 +305,15 @@ class _Extent:
                 self.equations = None
 
     def contains(self, points_2d: np.ndarray) -> np.ndarray:
+        inside = np.ones(len(points_2d), dtype=bool)
         if self.equations is None:
-            return np.ones(len(points_2d), dtype=bool)
-        dist = points_2d @ self.equations[:, :2].T + self.equations[:, 2]
-        return np.all(dist <= -self.margin_m, axis=1)
+            return inside
+        p = np.asarray(points_2d, dtype=np.float32)
+        for a, b, c in self.equations.astype(np.float32):
+            # One half-plane at a time over the points still inside: no (N, F) matrix.
+            idx = np.flatnonzero(inside)
+            inside[idx] = p[idx, 0] * a + p[idx, 1] * b + c <= -self.margin_m
+        return inside
 
 
 def _walls(
@@ -322,7 +333,7 @@ def _walls(
             break
         sub = pool if len(pool) <= params.ransac_subsample else rng.choice(
             pool, params.ransac_subsample, replace=False)
-        tri = points[sub[rng.integers(0, len(sub), size=(params.ransac_iterations, 3))]]
+        tri = points[sub[rng.integers(0, len(sub), size=(params.wall_ransac_iterations, 3))]]
         n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
         norm = np.linalg.norm(n, axis=1)
         ok = norm > 1e-12
@@ -511,9 +522,13 @@ def build_scene(cloud: Cloud, params: SceneParams | None = None) -> Scene:
         inl = np.zeros(h * w, dtype=bool)
         inl[np.flatnonzero(grid.valid.reshape(-1))[support.inliers]] = True
         extent = _Extent(local[inl, :2], params.extent_margin_m)
-        over = extent.contains(local[:, :2]).reshape(h, w)
-        roi = (grid.valid & over & (heights > params.min_height_m)
-               & (heights <= params.max_height_m))
+        with np.errstate(invalid="ignore"):
+            band = grid.valid & (heights <= params.max_height_m)
+        over = np.zeros(h * w, dtype=bool)
+        over[band.reshape(-1)] = extent.contains(local[band.reshape(-1), :2])
+        over = over.reshape(h, w)
+        with np.errstate(invalid="ignore"):
+            roi = band & over & (heights > params.min_height_m)
         if roi.sum() < params.min_instance_cells:
             warnings.append(WARN_NOTHING_ON_SUPPORT)
             roi = grid.valid & over & (heights <= params.max_height_m)

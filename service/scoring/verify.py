@@ -21,12 +21,15 @@ Camera frame, metres, throughout.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from service.geometry.camera import CameraIntrinsics, project
 from service.geometry.preprocess import Cloud
+from service.geometry.transform import transform_points
+from service.pose.ranking import excluded_mask
 from service.scene import Scene
 from service.scoring.suction import (
     DepthSurface,
@@ -36,6 +39,7 @@ from service.scoring.suction import (
     SurfaceIndex,
     score_suction,
 )
+from service.types import ExcludeSphere
 
 WARN_OFF_OBJECTS = "no candidate lies on an object the scene model found"
 
@@ -234,7 +238,10 @@ def _select(cloud: Cloud, scene: Scene, rows: np.ndarray, prior: np.ndarray,
     starts = np.maximum.accumulate(np.where(first, np.arange(len(order)), 0))
     within = np.empty(len(order), dtype=np.int64)
     within[by_inst] = np.arange(len(order)) - starts
-    keep = order[within < params.per_instance_cap][: params.num_verified]
+    # Tiers of ``per_instance_cap`` per instance: an instance's fifth candidate comes
+    # after every instance's first four, so one object cannot take all the places.
+    tier = within // max(1, params.per_instance_cap)
+    keep = order[np.lexsort((np.arange(len(order)), tier))][: params.num_verified]
     # Centre proposals: the candidate nearest the centre of mass of each large instance.
     big = sorted(scene.instances, key=lambda i: (i.cut_by_border, -i.num_cells))
     big = big[: params.centre_proposals]
@@ -262,16 +269,23 @@ def verify_candidates(
     normals_cam: np.ndarray | None,
     cup_radius_m: float,
     params: VerifyParams | None = None,
+    *,
+    exclude: Sequence[ExcludeSphere] = (),
 ) -> VerifiedCandidates:
     """Verify and refine candidates (``rows`` (M,) of ``cloud`` with ``prior`` (M,) in
     [0, 1] and optionally the normals (M, 3) they were proposed with); see the module
-    docstring."""
+    docstring. Neither a candidate nor a refined point may lie in an ``exclude`` sphere
+    (base frame): regions that failed before."""
     params = params or VerifyParams()
     if cloud.depth_m is None or cloud.intrinsics is None:
         raise ValueError("verification needs the cloud's depth image and intrinsics")
     rows = np.asarray(rows, dtype=np.int64).reshape(-1)
     prior = np.clip(np.asarray(prior, dtype=np.float64).reshape(-1), 0.0, 1.0)
     warnings: list[str] = []
+    if exclude and len(rows):
+        allowed = ~excluded_mask(cloud.points_base_m[rows], exclude)
+        rows, prior = rows[allowed], prior[allowed]
+        normals_cam = None if normals_cam is None else np.asarray(normals_cam)[allowed]
     on_object = scene.instance_labels[rows] >= 0 if len(rows) else np.zeros(0, bool)
     if scene.instances and len(rows):
         if not np.any(on_object):
@@ -311,6 +325,9 @@ def verify_candidates(
     same = scene.instance_at_pixels(uv) == instance[owner]
     ok &= near & (same | (instance[owner] < 0))
     ok[::tries] = True
+    if exclude:
+        ok &= ~excluded_mask(transform_points(cloud.T_base_cam, pts), exclude)
+        ok[::tries] = True  # the candidates themselves are outside already
     idx = np.flatnonzero(ok)
     obstacles = SurfaceIndex(scene.obstacles_cam_m)
     normals, sc = score_observed(surface, obstacles, scene, pts[idx], instance[owner[idx]],
