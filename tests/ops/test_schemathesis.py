@@ -41,7 +41,9 @@ SEED = int(os.environ.get("SUCTION_GRASP_FUZZ_SEED", "20261214"))
 #: Statuses the API documents for schema-valid requests it still refuses: the schema
 #: cannot say that base64 must decode to an image, or that the image must match the
 #: intrinsics (400, 422), nor the configured size limits (413).
-SEMANTIC_REJECTIONS = ["400", "413", "422"]
+#: Feedback may name a request id that was never answered (404) or contradict an
+#: outcome already recorded (409), which no schema can express either.
+SEMANTIC_REJECTIONS = ["400", "404", "409", "413", "422"]
 
 #: The learned model to fuzz with: SUCTION_GRASP_FUZZ_MODEL_DIR, else the bundled
 #: default model when this checkout has one (what the image serves), else none.

@@ -8,6 +8,7 @@ Thin, plain ``def`` routes (the database calls run in FastAPI's threadpool) over
 
 from __future__ import annotations
 
+import re
 from datetime import UTC, datetime
 from typing import Annotated, Any, Literal
 
@@ -16,6 +17,7 @@ from fastapi import APIRouter, Path, Query, Request, Response
 from service import schemas
 from service.api.context import STATE_LOG_FIELDS
 from service.api.deps import FeedbackDep
+from service.errors import InvalidFieldError
 from service.feedback.store import StatsFilter
 
 router = APIRouter(tags=["feedback"])
@@ -31,10 +33,27 @@ _UNAVAILABLE = (503, "The database cannot take the call now (Retry-After).")
 _INVALID = (422, "Invalid field; the message names it.")
 
 
-def _utc(value: datetime | None) -> datetime | None:
+#: RFC 3339 date-time with its offset, as the schema's ``format: date-time`` says (the
+#: lax datetime parsing of pydantic would also take numbers as Unix times).
+_RFC3339 = re.compile(
+    r"^\d{4}-\d{2}-\d{2}[Tt]\d{2}:\d{2}:\d{2}(\.\d{1,9})?([Zz]|[+-]\d{2}:\d{2})$")
+
+
+def _utc(value: str | None, field: str) -> datetime | None:
     if value is None:
         return None
-    return value.replace(tzinfo=UTC) if value.tzinfo is None else value.astimezone(UTC)
+    try:
+        if not _RFC3339.match(value):
+            raise ValueError(value)
+        parsed = datetime.fromisoformat(value.replace("z", "Z"))
+    except ValueError:
+        raise InvalidFieldError(f"must be an ISO 8601 date-time with its offset, e.g. "
+                                f"2026-03-01T12:00:00Z; got {value[:40]!r}",
+                                field=field) from None
+    return parsed.astimezone(UTC)
+
+
+_DATE_TIME = {"format": "date-time"}
 
 
 @router.post(
@@ -46,7 +65,8 @@ def _utc(value: datetime | None) -> datetime | None:
     responses={
         200: {"model": schemas.FeedbackResponse,
               "description": "An exact repeat of recorded feedback (idempotent)."},
-        **_responses(_AUTH, (404, "No answer was recorded under that request_id."),
+        **_responses((400, "The body is not JSON."), _AUTH,
+                     (404, "No answer was recorded under that request_id."),
                      (409, "That request_id and rank already have another outcome."),
                      (422, "Invalid field, or a rank the answer did not have."),
                      _UNAVAILABLE),
@@ -73,14 +93,17 @@ def post_feedback(body: schemas.FeedbackRequest, request: Request, response: Res
 )
 def feedback_stats(
     feedback: FeedbackDep,
-    since: Annotated[datetime | None, Query(description="ISO 8601; tries at or after.")] = None,
-    until: Annotated[datetime | None, Query(description="ISO 8601; tries before.")] = None,
+    since: Annotated[str | None, Query(description="ISO 8601; tries at or after.",
+                                       json_schema_extra=_DATE_TIME)] = None,
+    until: Annotated[str | None, Query(description="ISO 8601; tries before.",
+                                       json_schema_extra=_DATE_TIME)] = None,
     model: Annotated[str | None, Query(max_length=200, description="Model name.")] = None,
     version: Annotated[str | None, Query(max_length=100, description="Model version.")] = None,
     policy: Annotated[Literal["learned", "analytic"] | None, Query()] = None,
 ) -> schemas.FeedbackStats:
     """Tries and successes over an optional ``tried_at`` window."""
-    return feedback.stats(StatsFilter(since=_utc(since), until=_utc(until), model=model,
+    return feedback.stats(StatsFilter(since=_utc(since, "since"), until=_utc(until, "until"),
+                                      model=model,
                                       version=version, policy=policy))
 
 
