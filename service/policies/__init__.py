@@ -16,8 +16,8 @@ and ``num_points`` (points that reached the policy); it may also carry ``normals
 cloud's normal is used) and ``warnings``. A policy that also uses per-request options
 (e.g. the cup radius) implements ``candidates_for_request(cloud, params, timings, *,
 scene)``, which the predictor then prefers. The predictor verifies and refines the
-candidates (``service.scoring.verify``) whatever the policy. The predictor needs nothing else, so a new kind of
-policy plugs in without changes to it.
+candidates (``service.scoring.verify``) whatever the policy, and needs nothing else, so
+a new kind of policy plugs in without changes to it.
 """
 
 from __future__ import annotations

@@ -113,7 +113,8 @@ class SceneParams:
     #: An instance with a cell this close to the image border (share of the image size)
     #: is cut by it.
     border_band_fraction: float = 0.03
-    #: Pieces of a border-cut thing: instances closer than this to it in 3-D.
+    #: Cells above the support closer than this belong to the same thing when deciding
+    #: what the image border cuts.
     cut_link_m: float = 0.02
     #: Components with fewer grid cells are noise, not objects.
     min_instance_cells: int = 20
@@ -414,30 +415,35 @@ def _components(grid: _Grid, roi: np.ndarray, params: SceneParams, focal: float)
     return out
 
 
-def _spread_cut(grid: _Grid, labels: np.ndarray, cut: np.ndarray, params: SceneParams
-                ) -> np.ndarray:
-    """Instances next to a border-cut one (within ``cut_link_m`` in 3-D between
-    neighbouring cells, whatever the crease) are pieces of the same cut thing."""
-    num = len(cut)
-    if num == 0 or not cut.any():
-        return cut
-    pairs = []
+def _cut_by_border(grid: _Grid, above: np.ndarray, labels: np.ndarray, border: np.ndarray,
+                   num: int, params: SceneParams) -> np.ndarray:
+    """(num,) bool: instances that are part of something the image border cuts.
+
+    ``above`` (h, w) marks every cell above the support that is not a wall, before the
+    extent and height limits: a thing reaching out of the image (a robot's own hardware
+    at the bottom of the view, say) is cut even where the limits trimmed the part of it
+    that touches the border. Cells of ``above`` are linked to neighbours closer than
+    ``cut_link_m``; an instance is cut when its cells' component reaches ``border``."""
+    h, w = above.shape
+    ids = np.arange(h * w).reshape(h, w)
+    rows, cols = [], []
     for a, b in (((slice(None), slice(None, -1)), (slice(None), slice(1, None))),
-                 ((slice(None, -1), slice(None)), (slice(1, None), slice(None))),
-                 ((slice(None, -1), slice(None, -1)), (slice(1, None), slice(1, None))),
-                 ((slice(None, -1), slice(1, None)), (slice(1, None), slice(None, -1)))):
-        la, lb = labels[a], labels[b]
+                 ((slice(None, -1), slice(None)), (slice(1, None), slice(None)))):
         with np.errstate(invalid="ignore"):
             close = np.linalg.norm(grid.points[b] - grid.points[a], axis=-1) <= params.cut_link_m
-        sel = (la >= 0) & (lb >= 0) & (la != lb) & close
-        pairs.append(np.stack([la[sel], lb[sel]], axis=1))
-    edges = np.unique(np.concatenate(pairs), axis=0)
-    if len(edges) == 0:
-        return cut
-    graph = coo_matrix((np.ones(len(edges), dtype=np.int8), (edges[:, 0], edges[:, 1])),
-                       shape=(num, num))
+        sel = above[a] & above[b] & close
+        rows.append(ids[a][sel])
+        cols.append(ids[b][sel])
+    r, c = np.concatenate(rows), np.concatenate(cols)
+    graph = coo_matrix((np.ones(len(r), dtype=np.int8), (r, c)), shape=(h * w, h * w))
     _, comp = connected_components(graph, directed=False)
-    return np.isin(comp, comp[cut])
+    comp = comp.reshape(h, w)
+    reach = np.zeros(int(comp.max()) + 1, dtype=bool)
+    reach[comp[above & border]] = True
+    on = labels >= 0
+    cut = np.zeros(num, dtype=bool)
+    cut[labels[on][reach[comp[on]]]] = True
+    return cut
 
 
 def _extruded_com(
@@ -529,6 +535,7 @@ def build_scene(cloud: Cloud, params: SceneParams | None = None) -> Scene:
         over = over.reshape(h, w)
         with np.errstate(invalid="ignore"):
             roi = band & over & (heights > params.min_height_m)
+            above = grid.valid & (heights > params.min_height_m)
         if roi.sum() < params.min_instance_cells:
             warnings.append(WARN_NOTHING_ON_SUPPORT)
             roi = grid.valid & over & (heights <= params.max_height_m)
@@ -539,7 +546,9 @@ def build_scene(cloud: Cloud, params: SceneParams | None = None) -> Scene:
             for normal, offset in walls:
                 # On the wall, or behind it as the camera sees it: outside the bin.
                 with np.errstate(invalid="ignore"):
-                    roi &= ~(flat_pts @ normal + offset <= params.wall_distance_m).reshape(h, w)
+                    outside = (flat_pts @ normal + offset <= params.wall_distance_m).reshape(h, w)
+                roi &= ~outside
+                above &= ~outside
     else:
         warnings.append(WARN_NO_SUPPORT)
         # Heights against the lowest visible point along up: the extrusion then goes down
@@ -548,6 +557,7 @@ def build_scene(cloud: Cloud, params: SceneParams | None = None) -> Scene:
         floor = np.nanmin(np.where(grid.valid, along, np.nan)) if grid.valid.any() else 0.0
         heights = along - floor
         roi = grid.valid.copy()
+        above = roi.copy()
         extent = None
     grid_labels = _components(grid, roi, params, focal)
     num = int(grid_labels.max()) + 1 if grid_labels.size else 0
@@ -569,8 +579,7 @@ def build_scene(cloud: Cloud, params: SceneParams | None = None) -> Scene:
     band = max(1, int(math.ceil(params.border_band_fraction * max(h, w))))
     border = np.zeros((h, w), dtype=bool)
     border[:band, :] = border[-band:, :] = border[:, :band] = border[:, -band:] = True
-    cut = np.bincount(lab_flat[on & border.reshape(-1)], minlength=num) > 0
-    cut = _spread_cut(grid, grid_labels, cut, params)
+    cut = _cut_by_border(grid, above, grid_labels, border, num, params)
     cells = np.bincount(lab_flat[on], minlength=num)
     hole_next = np.zeros((h, w), dtype=bool)
     inval = ~grid.valid
