@@ -104,7 +104,7 @@ def test_training_batches_rotate_the_offsets_with_the_points(shards, tiny_run):
     plain = collate(scenes, 0.5)
     turned = collate(scenes, 0.5, np.random.default_rng(3), cfg.data)
     assert plain.context is not None and turned.context is not None
-    for b, scene in enumerate(scenes):
+    for b in range(len(scenes)):
         p0, c0 = plain.points[b].numpy(), plain.context[b].numpy()
         p1, c1 = turned.points[b].numpy(), turned.context[b].numpy()
         centre = p0.mean(axis=0)
