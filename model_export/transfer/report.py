@@ -161,3 +161,44 @@ def object_table(rows: list[dict]) -> str:
     lines += [f"| {r['sensor']} | {r['object']} | {r['policy']} | {r['scenes']} "
               f"| {_pct(r['top1_success'])} |" for r in rows]
     return "\n".join(lines)
+
+
+def headline(report: dict, policy: str, sensor: str = "second") -> dict[str, str]:
+    """The headline measures of one policy in a transfer report, formatted."""
+    rows = {(r["sensor"], r["kind"], r["policy"]): r for r in report["synthetic_rows"]}
+    real = {r["policy"]: r for r in report["real_rows"]}
+    out: dict[str, str] = {}
+    for kind, label in (("single", "single object"), ("clutter", "clutter")):
+        r = rows.get((sensor, kind, policy))
+        out[f"{label}, top-1 success"] = _pct(r["top1_success"]) if r else "–"
+        out[f"{label}, success within {FALLBACK_TRIES}"] = (
+            _pct(r[f"success_within_{FALLBACK_TRIES}"]) if r else "–")
+    r = rows.get((sensor, "all", policy))
+    out["approach error at the top-1 contact, median (mean)"] = (
+        f"{_num(r['top1_angle_error_deg_median'])}° ({_num(r['top1_angle_error_deg_mean'])}°)"
+        if r else "–")
+    q = real.get(policy)
+    if q:
+        hits = round(q["top1_on_object"] * q["frames"]) if q["top1_on_object"] is not None else 0
+        out[f"real frames, top-1 on an object ({q['frames']} frames)"] = (
+            f"{_pct(q['top1_on_object'])} ({hits})")
+        out["real frames with a top-5 grasp off the objects"] = (
+            f"{q['frames_with_top5_off_object']} of {q['frames']}")
+        out["real frames: top-5 grasps off the objects"] = _pct(q["top5_off_object_fraction"])
+    return out
+
+
+def comparison_table(before: dict, after: dict, policies: tuple[str, ...] = ("learned",
+                                                                             "analytic"),
+                     sensor: str = "second") -> str:
+    """The headline measures before and after, per policy (two transfer reports)."""
+    cells = {(p, which): headline(report, p, sensor)
+             for p in policies for which, report in (("before", before), ("after", after))}
+    measures = list(next(iter(cells.values())))
+    head = "| measure | " + " | ".join(f"{p}, {w}" for p in policies
+                                        for w in ("before", "after")) + " |"
+    lines = [head, "|---" * (1 + 2 * len(policies)) + "|"]
+    for m in measures:
+        lines.append(f"| {m} | " + " | ".join(cells[(p, w)].get(m, "–") for p in policies
+                                                for w in ("before", "after")) + " |")
+    return "\n".join(lines)

@@ -60,3 +60,31 @@ def test_the_same_seed_gives_the_same_scenes_and_answers(mesh_dir, tmp_path):
     for r in reports[1]:
         r.pop("total_ms")
     assert reports[0] == reports[1]
+
+
+def _record(kind: str, policy: str, success: list[bool]) -> dict:
+    n = len(success)
+    return {"sensor": "second", "kind": kind, "policy": policy, "num_grasps": n,
+            "success": success, "causes": ["" if s else "seal" for s in success],
+            "instance": [0] * n, "near_edge": [False] * n, "angle_error_deg": [3.0] * n,
+            "seal": [0.9] * n, "wrench": [0.9] * n, "total_ms": 50.0, "objects": ["o"]}
+
+
+def test_comparison_table_sets_each_policy_before_beside_after():
+    from model_export.transfer.report import comparison_table, real_rows, synthetic_rows
+
+    def report(learned_single: list[bool]) -> dict:
+        records = [_record("single", "learned", learned_single),
+                   _record("clutter", "learned", [False, False, True]),
+                   _record("single", "analytic", [False]),
+                   _record("clutter", "analytic", [])]
+        frames = [{"policy": p, "num_grasps": 1, "on_object": [True], "top5_off_object": 0}
+                  for p in ("learned", "analytic")]
+        return {"synthetic_rows": synthetic_rows(records), "real_rows": real_rows(frames)}
+
+    table = comparison_table(report([False, True]), report([True]))
+    lines = {line.split(" | ")[0].lstrip("| "): line for line in table.splitlines()}
+    assert lines["single object, top-1 success"].endswith("| 0.0 % | 100.0 % | 0.0 % | 0.0 % |")
+    assert "| 100.0 % | 100.0 % |" in lines["single object, success within 3"]
+    assert lines["clutter, success within 3"].endswith("| 100.0 % | 100.0 % | 0.0 % | 0.0 % |")
+    assert "| 100.0 % (1) |" in lines["real frames, top-1 on an object (1 frames)"]
