@@ -14,6 +14,7 @@ the matches.
 
 from __future__ import annotations
 
+import io
 import logging
 from collections import defaultdict
 from dataclasses import dataclass, field
@@ -21,6 +22,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from PIL import Image
 
 from model_export.labels.labeller import true_surface_points
 from service.geometry.preprocess import preprocess
@@ -30,6 +32,7 @@ logger = logging.getLogger(__name__)
 MATCH_IOU = 0.5
 MIN_TRUE_ROWS = 10
 PICTURE_FILE = "segmentation.png"
+PICTURE_COLOURS = 64
 
 
 def match_instances(true_labels: np.ndarray, predicted_labels: np.ndarray,
@@ -137,8 +140,11 @@ def draw_scenes(drawn: list[tuple], path: Path) -> None:
         for ax in row:
             ax.set_axis_off()
     fig.tight_layout()
-    fig.savefig(path, dpi=80)
+    buffer = io.BytesIO()
+    fig.savefig(buffer, dpi=80)
     plt.close(fig)
+    # A palette image is a fraction of the size of the RGBA one, for a few label colours.
+    Image.open(buffer).convert("RGB").quantize(PICTURE_COLOURS).save(path, optimize=True)
 
 
 def segmentation_table(rows: list[dict]) -> str:
