@@ -14,6 +14,7 @@ from __future__ import annotations
 import logging
 import time
 from collections.abc import Mapping
+from typing import Any
 
 import numpy as np
 
@@ -29,8 +30,15 @@ from service.policies import Policy, RequestAwarePolicy
 from service.pose.grasp_pose import DEFAULT_STANDOFF_M, grasp_quaternions, pregrasp_position
 from service.pose.ranking import rank_grasps
 from service.scene import Scene, SceneParams, build_scene
+from service.scoring.points import PointQuery, all_invalid, score_points
 from service.scoring.verify import VerifiedCandidates, VerifyParams, verify_candidates
-from service.types import DEFAULT_CUP_RADIUS_M, GraspResult, Prediction, PredictParams
+from service.types import (
+    DEFAULT_CUP_RADIUS_M,
+    GraspResult,
+    Prediction,
+    PredictParams,
+    Scoring,
+)
 
 logger = logging.getLogger(__name__)
 
@@ -172,6 +180,77 @@ class Predictor:
             timings_ms=timings,
             warnings=warnings,
             scene=scene,
+        )
+
+    def score(
+        self,
+        depth_m: np.ndarray,
+        intrinsics: CameraIntrinsics,
+        T_base_cam: np.ndarray,
+        params: PredictParams,
+        queries: list[PointQuery],
+        point_scorer: Any = None,
+    ) -> Scoring:
+        """Score the given points (``POST /v1/score``) on one depth frame.
+
+        The same line as ``predict`` up to the scene model (preprocessing of the default
+        policy, ``build_scene`` once), then ``scoring.points.score_points``: each query's
+        contact, footprint normal, seal, wrench about its instance's centre of mass and
+        collision, by the one implementation verification uses. ``point_scorer`` (a
+        ``service.inference.single_point.SinglePointModel``) adds the learned
+        probability. ``params.policy`` is ignored; ``top_k`` and the ranking options too.
+        """
+        start_total = time.perf_counter()
+        policy = self.policies[self.default_policy]
+        T = validate_rigid(T_base_cam)
+        timings: dict[str, float] = {}
+        workspace = None
+        if params.workspace_min_base_m is not None and params.workspace_max_base_m is not None:
+            workspace = (params.workspace_min_base_m, params.workspace_max_base_m)
+        cloud = preprocess(
+            depth_m, intrinsics, T, policy.preprocess_params,
+            mask=params.mask, workspace=workspace, depth_range=params.depth_range_m,
+            timings=timings,
+        )
+        warnings: list[str] = []
+        if cloud.num_valid_pixels == 0:
+            warnings.append(WARN_NO_DEPTH)
+        elif len(cloud) == 0:
+            warnings.append(WARN_EMPTY_ROI)
+        if len(cloud) == 0:
+            timings["total"] = _ms(start_total)
+            return Scoring(
+                points=all_invalid(queries, warnings[-1]), learned=None, frame=cloud.frame,
+                policy=self.default_policy, model=policy.identity,
+                scorer=None if point_scorer is None else point_scorer.identity,
+                T_base_cam=T, timings_ms=timings, warnings=warnings, cloud=cloud,
+            )
+        start = time.perf_counter()
+        scene = build_scene(cloud, self.scene_params)
+        timings["scene"] = _ms(start)
+        warnings.extend(scene.warnings)
+        cup_radius = float(params.cup_radius_m or getattr(policy, "cup_radius_m", None)
+                           or DEFAULT_CUP_RADIUS_M)
+        start = time.perf_counter()
+        scores = score_points(cloud, scene, queries, cup_radius, self.verify_params.suction,
+                              mask=params.mask, workspace=workspace)
+        timings["verify"] = _ms(start)
+        learned = None
+        if point_scorer is not None:
+            start = time.perf_counter()
+            learned = np.full(len(scores), np.nan)
+            ok = np.flatnonzero(scores.valid)
+            if len(ok) and len(cloud):
+                learned[ok] = point_scorer.score(cloud, scene, scores.contacts_cam_m[ok],
+                                                 scores.normals_cam[ok])
+            timings["inference"] = _ms(start)
+        timings.setdefault("inference", 0.0)
+        timings["total"] = _ms(start_total)
+        return Scoring(
+            points=scores, learned=learned, frame=cloud.frame, policy=self.default_policy,
+            model=policy.identity,
+            scorer=None if point_scorer is None else point_scorer.identity,
+            T_base_cam=T, timings_ms=timings, warnings=warnings, scene=scene, cloud=cloud,
         )
 
     def _postprocess(

@@ -15,6 +15,7 @@ from datetime import UTC, datetime
 from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic.json_schema import SkipJsonSchema
 
 #: Most grasps one request may ask for.
 MAX_TOP_K = 100
@@ -226,6 +227,68 @@ class PredictRequest(PredictOptions):
     depth: DepthImage
 
 
+#: Most points one score request may ask about.
+MAX_SCORE_POINTS = 256
+
+
+class ScorePoint(_Request):
+    """One query of ``POST /v1/score``: a pixel, or a position in the answer's frame."""
+
+    pixel: Annotated[list[float], Field(min_length=2, max_length=2)] | None = Field(
+        default=None, description="[u, v] in the input image; the contact is its depth reading."
+    )
+    position: Vec3 | None = Field(
+        default=None,
+        description="[x, y, z] metres in the answer's frame (base, or camera when "
+        "camera_to_base is identity); the contact is the reading at its pixel.",
+    )
+    approach: Vec3 | None = Field(
+        default=None,
+        description="Unit vector the cup travels along, in the answer's frame "
+        "(default: minus the surface normal at the contact).",
+    )
+
+    @model_validator(mode="after")
+    def _one_location(self) -> ScorePoint:
+        if (self.pixel is None) == (self.position is None):
+            raise ValueError("give exactly one of pixel and position")
+        if self.pixel is not None:
+            _require_finite(self.pixel, "pixel")
+        if self.position is not None:
+            _require_coordinates(self.position, "position")
+        if self.approach is not None:
+            _require_finite(self.approach, "approach")
+            if math.sqrt(sum(v * v for v in self.approach)) < 1e-9:
+                raise ValueError("approach must be a non-zero vector")
+        return self
+
+
+class ScoreOptions(PredictOptions):
+    """Every field of a score request except the depth image (the JSON of the multipart
+    ``request`` part): the predict options without ``top_k``, plus ``points``."""
+
+    top_k: SkipJsonSchema[None] = Field(default=None, exclude=True)  # type: ignore[assignment]
+    points: list[ScorePoint] = Field(min_length=1, max_length=MAX_SCORE_POINTS)
+    include_scene: bool = Field(
+        default=False,
+        description="Also answer the scene model (support, up, instances, a coarse grid of "
+        "the frame) under `scene`; what the viewer draws.",
+    )
+
+    @field_validator("top_k", mode="before")
+    @classmethod
+    def _no_top_k(cls, value: object) -> None:
+        if value is not None:
+            raise ValueError("is not a field of a score request (it scores the points given)")
+        return None
+
+
+class ScoreRequest(ScoreOptions):
+    """JSON body of ``POST /v1/score``."""
+
+    depth: DepthImage
+
+
 class FeedbackRequest(_Request):
     """JSON body of ``POST /v1/feedback``: what happened when a robot tried one grasp."""
 
@@ -301,6 +364,81 @@ class PredictResponse(_Response):
     timings_ms: dict[str, float]
     num_points: int | None = None
     warnings: list[str] = Field(default_factory=list)
+
+
+class PointScore(_Response):
+    """The answer for one query of ``POST /v1/score``."""
+
+    index: int = Field(description="The query's position in `points`.")
+    valid: bool = Field(description="False when the query hits no surface; see `reason`.")
+    reason: str | None = Field(default=None, description="Why the query is not valid.")
+    score: float | None = Field(
+        default=None, ge=0.0, le=1.0,
+        description="The learned single-point scorer's probability of a sealed, successful "
+        "pick (null when no scorer is loaded, or the query is not valid).",
+    )
+    seal: float | None = Field(default=None, ge=0.0, le=1.0)
+    wrench: float | None = Field(default=None, ge=0.0, le=1.0)
+    quality: float | None = Field(default=None, ge=0.0, le=1.0,
+                                  description="seal * wrench * (1 - collision).")
+    collision: bool | None = Field(default=None, description="The cup body hits the scene.")
+    position: list[float] | None = Field(default=None, description="Contact scored, in `frame`.")
+    normal: list[float] | None = Field(default=None, description="Footprint normal, in `frame`.")
+    approach: list[float] | None = Field(default=None, description="Approach used, in `frame`.")
+    pixel: list[float] | None = Field(default=None, description="[u, v] of the contact.")
+    instance: int | None = Field(
+        default=None, description="Scene-model instance the contact is on (null: none)."
+    )
+
+
+class SceneInstance(_Response):
+    id: int
+    com: list[float] = Field(description="Estimated centre of mass, in `frame`.")
+    extent: list[float] = Field(description="Width and depth on the support, height, metres.")
+    cut_by_border: bool
+    num_cells: int
+    pixel: list[float] = Field(description="[u, v] mean pixel of its grid cells.")
+
+
+class SceneSupport(_Response):
+    normal: list[float] = Field(description="Unit normal (along up), in `frame`.")
+    offset: float = Field(description="n . p + offset = 0 for p on the plane, metres.")
+
+
+class SceneGrid(_Response):
+    """The scene model's grid: every ``stride``-th pixel, row-major."""
+
+    stride: int
+    width: int
+    height: int
+    depth_m: list[float] = Field(description="Camera z per cell, metres; 0 = no reading.")
+    labels: list[int] = Field(description="Instance per cell; -1 none, -2 the support.")
+
+
+class SceneSummary(_Response):
+    """What the scene model took the frame to be (``include_scene``)."""
+
+    up: list[float]
+    up_source: str
+    support: SceneSupport | None = None
+    instances: list[SceneInstance] = Field(default_factory=list)
+    grid: SceneGrid
+    points: list[float] = Field(
+        default_factory=list,
+        description="Grid points with a reading, [x, y, z, ...] flattened, in `frame`.",
+    )
+    point_labels: list[int] = Field(default_factory=list, description="Label of each point.")
+
+
+class ScoreResponse(_Response):
+    scores: list[PointScore]
+    frame: Literal["base", "camera"]
+    model: ModelRef
+    scorer: ModelRef | None = Field(default=None, description="The single-point scorer.")
+    request_id: str
+    timings_ms: dict[str, float]
+    warnings: list[str] = Field(default_factory=list)
+    scene: SceneSummary | None = None
 
 
 class ErrorDetail(_Response):

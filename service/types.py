@@ -79,3 +79,22 @@ class Prediction:
     warnings: list[str] = field(default_factory=list)
     #: The frame's scene model (``service.scene.Scene``), when one was built.
     scene: Any = None
+
+
+@dataclass
+class Scoring:
+    """The answer of ``Predictor.score``: ``points`` (``service.scoring.points.PointScores``,
+    camera frame), ``learned`` (M,) the single-point scorer's probabilities (None without
+    one; NaN where a query is not valid), and the frame's cloud and scene."""
+
+    points: Any
+    learned: np.ndarray | None
+    frame: str
+    policy: str
+    model: ModelIdentity
+    scorer: ModelIdentity | None
+    T_base_cam: np.ndarray
+    timings_ms: dict[str, float] = field(default_factory=dict)
+    warnings: list[str] = field(default_factory=list)
+    scene: Any = None
+    cloud: Any = None

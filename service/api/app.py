@@ -38,7 +38,7 @@ from service.api.registry import (
     default_predictor_factory,
     load_learned_model,
 )
-from service.api.routes import feedback, health, models, predict
+from service.api.routes import feedback, health, models, pages, predict, score
 from service.feedback.service import FeedbackService
 from service.settings import Settings
 
@@ -120,7 +120,8 @@ def create_app(
         description=API_DESCRIPTION,
         version=_version(),
         lifespan=lifespan,
-        docs_url="/docs",
+        # Served by ``routes.pages`` from packaged assets: no CDN, so /docs works offline.
+        docs_url=None,
         redoc_url=None,
         openapi_url="/openapi.json",
     )
@@ -133,6 +134,8 @@ def create_app(
     app.include_router(health.router)
     app.include_router(models.router)
     app.include_router(predict.router)
+    app.include_router(score.router)
+    app.include_router(pages.router)
     app.include_router(feedback.router)
     app.openapi = lambda: build_openapi(app)  # type: ignore[method-assign]
 

@@ -27,6 +27,10 @@ API_KEY_HEADER = "X-API-Key"
 BEARER_PREFIX = "bearer "
 #: Always reachable without a key: the documentation.
 DOC_PATHS = frozenset({"/docs", "/docs/oauth2-redirect", "/redoc", "/openapi.json"})
+#: Path prefixes always reachable without a key: the documentation's assets and the
+#: viewer's page and static files (a browser cannot send a key header when it loads a
+#: page; the viewer sends the key it is given with each API call).
+OPEN_PREFIXES = ("/docs/assets/", "/viewer/static/")
 #: Reachable without a key unless ``auth_health`` is set.
 PROBE_PATHS = frozenset({"/healthz", "/readyz", "/metrics"})
 UNAUTHORIZED_MESSAGE = (
@@ -55,6 +59,10 @@ def key_matches(candidate: bytes, keys: Iterable[bytes]) -> bool:
     return matched
 
 
+def _is_open_prefix(path: str) -> bool:
+    return path == "/viewer" or path.startswith(OPEN_PREFIXES)
+
+
 class ApiKeyMiddleware:
     """Answers 401 to requests without a valid key on protected paths."""
 
@@ -74,7 +82,8 @@ class ApiKeyMiddleware:
         self.metrics = metrics
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
-        if scope["type"] != "http" or scope.get("path") in self.open_paths:
+        path = scope.get("path", "")
+        if scope["type"] != "http" or path in self.open_paths or _is_open_prefix(path):
             await self.app(scope, receive, send)
             return
         candidate = presented_key(Headers(scope=scope))

@@ -37,7 +37,8 @@ OPERATION_SECURITY: list[dict[str, list[str]]] = [{"bearerAuth": []}, {"apiKeyHe
 
 def _request_components() -> dict[str, Any]:
     components: dict[str, Any] = {}
-    for model in (schemas.PredictRequest, schemas.PredictOptions):
+    for model in (schemas.PredictRequest, schemas.PredictOptions, schemas.ScoreRequest,
+                  schemas.ScoreOptions):
         schema = model.model_json_schema(ref_template=REF_TEMPLATE, mode="validation")
         components.update(schema.pop("$defs", {}))
         components[model.__name__] = schema

@@ -25,7 +25,7 @@ from typing import Any, Final, Literal, Protocol
 from service import schemas
 from service.errors import InvalidFieldError, ServiceUnavailableError
 from service.settings import Settings
-from service.types import ModelIdentity, Prediction, PredictParams
+from service.types import ModelIdentity, Prediction, PredictParams, Scoring
 
 logger = logging.getLogger(__name__)
 
@@ -45,6 +45,11 @@ class PredictorLike(Protocol):
         self, depth_m: Any, intrinsics: Any, T_base_cam: Any, params: PredictParams
     ) -> Prediction: ...
 
+    def score(
+        self, depth_m: Any, intrinsics: Any, T_base_cam: Any, params: PredictParams,
+        queries: Any, point_scorer: Any = None,
+    ) -> Scoring: ...
+
 
 #: Builds a predictor from ``{policy name: policy}`` and the default policy name.
 PredictorFactory = Callable[[Mapping[str, Any], str], PredictorLike]
@@ -56,6 +61,8 @@ class LoadedModel:
 
     policy: Any
     card: schemas.ModelCard
+    #: The bundle's single-point scorer (``service.inference.single_point``), if it has one.
+    point_scorer: Any = None
 
     @property
     def name(self) -> str:
@@ -90,7 +97,28 @@ def load_learned_model(directory: Path) -> LoadedModel:
         inputs=[spec.model_dump(mode="json") for spec in manifest.inputs],
         outputs=[spec.model_dump(mode="json") for spec in manifest.outputs],
     )
-    return LoadedModel(policy=LearnedPolicy(bundle), card=card)
+    return LoadedModel(policy=LearnedPolicy(bundle), card=card,
+                       point_scorer=load_point_scorer(directory))
+
+
+def load_point_scorer(directory: Path) -> Any:
+    """The single-point scorer shipped in ``directory/single_point``, or None when the
+    bundle has none or it fails verification (logged: ``/v1/score`` then answers
+    ``score: null``, everything else is unaffected)."""
+    from service.inference.manifest import BundleError
+    from service.inference.single_point import SINGLE_POINT_DIR, load_single_point
+
+    path = directory / SINGLE_POINT_DIR
+    if not path.is_dir():
+        return None
+    try:
+        scorer = load_single_point(path)
+    except BundleError as exc:
+        logger.error("single-point scorer in %s not loaded: %s", path, exc)
+        return None
+    logger.info("single-point scorer %s version %s sha256 %s loaded from %s",
+                scorer.manifest.name, scorer.manifest.version, scorer.manifest.sha256, path)
+    return scorer
 
 
 def default_predictor_factory(policies: Mapping[str, Any], default_policy: str) -> PredictorLike:
@@ -250,6 +278,25 @@ class PolicyRegistry:
                 retry_after_s=self.retry_after_s,
             )
         return chosen, self._predictors[name]
+
+    def select_scorer(self, model: str | None) -> tuple[PredictorLike, Any]:
+        """The predictor and single-point scorer (None: no scorer) answering a score
+        request naming ``model`` (None: the default model). The analytic breakdown needs
+        no network: without a usable learned model the analytic predictor answers."""
+        if model is not None and model not in self.models:
+            known = ", ".join(sorted(self.models)) or "none"
+            raise InvalidFieldError(f"no loaded model is named {model!r} (loaded: {known})",
+                                    field="model")
+        name = model or self.default_model
+        loaded = self.models.get(name) if name is not None else None
+        if loaded is not None and (model is not None or self.default_policy == POLICY_LEARNED):
+            return self._predictors[loaded.name], loaded.point_scorer
+        predictor = self._predictors.get(None)
+        if predictor is None:
+            raise ServiceUnavailableError("no policy is available to score with",
+                                          code=CODE_MODEL_UNAVAILABLE,
+                                          retry_after_s=self.retry_after_s)
+        return predictor, None if loaded is None else loaded.point_scorer
 
     def cards(self) -> list[schemas.ModelCard]:
         """What ``/v1/models`` lists: the analytic policy, then every learned model."""

@@ -54,7 +54,7 @@ class PredictInput:
     depth (``depth.data`` in JSON, ``depth`` in multipart).
     """
 
-    options: schemas.PredictOptions
+    options: schemas.PredictOptions  # schemas.ScoreOptions for a score request
     depth_data: bytes | str
     depth_encoding: str
     depth_scale: float
@@ -97,14 +97,25 @@ async def read_predict_input(request: Request) -> PredictInput:
 
     A saturated server refuses (503) before reading the body.
     """
+    return await _read_input(request, schemas.PredictRequest, schemas.PredictOptions)
+
+
+async def read_score_input(request: Request) -> PredictInput:
+    """Parse the body of a score request (``ScoreRequest`` / ``ScoreOptions``), either
+    content type, as ``read_predict_input`` does a predict request's."""
+    return await _read_input(request, schemas.ScoreRequest, schemas.ScoreOptions)
+
+
+async def _read_input(request: Request, request_model: type[schemas.PredictOptions],
+                      options_model: type[schemas.PredictOptions]) -> PredictInput:
     limiter = getattr(request.app.state, "limiter", None)
     if limiter is not None:
         limiter.check_admission()
     media_type = media_type_of(request)
     if media_type == JSON_MEDIA_TYPE or media_type.endswith("+json"):
-        return await _read_json(request)
+        return await _read_json(request, request_model, options_model)
     if media_type == MULTIPART_MEDIA_TYPE:
-        return await _read_multipart(request)
+        return await _read_multipart(request, options_model)
     request.app.state.metrics.reject(REJECT_REASON_MEDIA_TYPE)
     raise UnsupportedMediaTypeError(
         f"must be {JSON_MEDIA_TYPE} or {MULTIPART_MEDIA_TYPE}, got {media_type or 'none'!r}",
@@ -112,16 +123,17 @@ async def read_predict_input(request: Request) -> PredictInput:
     )
 
 
-async def _read_json(request: Request) -> PredictInput:
+async def _read_json(request: Request, request_model: type[schemas.PredictOptions],
+                     options_model: type[schemas.PredictOptions]) -> PredictInput:
     body = await request.body()
     try:
         # Off the event loop: a body may be tens of megabytes of JSON.
-        parsed = await run_in_threadpool(schemas.PredictRequest.model_validate_json, body)
+        parsed: Any = await run_in_threadpool(request_model.model_validate_json, body)
     except ValidationError as exc:
         raise _validation_error(exc, whole="body") from None
     depth = parsed.depth
-    options = schemas.PredictOptions.model_construct(
-        **{name: getattr(parsed, name) for name in schemas.PredictOptions.model_fields}
+    options = options_model.model_construct(
+        **{name: getattr(parsed, name) for name in options_model.model_fields}
     )
     return PredictInput(
         options=options,
@@ -154,7 +166,8 @@ def _parse_scale(text: str) -> float:
     return scale
 
 
-async def _read_multipart(request: Request) -> PredictInput:
+async def _read_multipart(request: Request,
+                          options_model: type[schemas.PredictOptions]) -> PredictInput:
     settings = request.app.state.settings
     form = await request.form(max_files=MAX_FILE_PARTS, max_fields=MAX_FIELD_PARTS,
                               max_part_size=settings.max_body_bytes)
@@ -173,7 +186,7 @@ async def _read_multipart(request: Request) -> PredictInput:
             raise InvalidFieldError("a part with the request JSON (without depth) is required",
                                     field=PART_REQUEST)
         try:
-            options = schemas.PredictOptions.model_validate_json(await _part_bytes(request_part))
+            options = options_model.model_validate_json(await _part_bytes(request_part))
         except ValidationError as exc:
             raise _validation_error(exc, whole=PART_REQUEST) from None
         scale_part = form.get(PART_SCALE)
@@ -210,13 +223,14 @@ async def _read_multipart(request: Request) -> PredictInput:
     )
 
 
-def predict_request_body_openapi() -> dict[str, Any]:
-    """The OpenAPI ``requestBody`` of predict: both content types, referencing the
-    component schemas ``PredictRequest`` and ``PredictOptions``."""
+def predict_request_body_openapi(request_schema: str = "PredictRequest",
+                                 options_schema: str = "PredictOptions") -> dict[str, Any]:
+    """The OpenAPI ``requestBody`` of predict (or, with ``ScoreRequest`` and
+    ``ScoreOptions``, of score): both content types, referencing the component schemas."""
     return {
         "required": True,
         "content": {
-            JSON_MEDIA_TYPE: {"schema": {"$ref": "#/components/schemas/PredictRequest"}},
+            JSON_MEDIA_TYPE: {"schema": {"$ref": f"#/components/schemas/{request_schema}"}},
             MULTIPART_MEDIA_TYPE: {
                 "schema": {
                     "type": "object",
@@ -228,7 +242,7 @@ def predict_request_body_openapi() -> dict[str, Any]:
                             "(uint16 or float32, 2-D) or 16-bit / float32 TIFF.",
                         },
                         PART_REQUEST: {
-                            "$ref": "#/components/schemas/PredictOptions",
+                            "$ref": f"#/components/schemas/{options_schema}",
                             "description": "The JSON body without `depth`.",
                         },
                         PART_SCALE: {

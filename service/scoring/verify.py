@@ -36,7 +36,6 @@ from service.scoring.suction import (
     SuctionModelParams,
     SuctionScores,
     Surface,
-    SurfaceIndex,
     score_suction,
 )
 from service.types import ExcludeSphere
@@ -172,15 +171,23 @@ def score_observed(
     instance: np.ndarray,
     cup_radius_m: float,
     params: SuctionModelParams,
+    approaches_cam: np.ndarray | None = None,
 ) -> tuple[np.ndarray, SuctionScores]:
     """(footprint normals (M, 3), scores) of contacts on the observed depth, each about
-    the centre of mass of its instance, gravity against the scene's up."""
+    the centre of mass of its instance, gravity against the scene's up. The cup travels
+    along minus the footprint normal, or along ``approaches_cam`` (M, 3) unit where a
+    row of it is finite (a caller's own approach)."""
     contacts = np.asarray(contacts_cam_m, dtype=np.float64).reshape(-1, 3)
     gathered = GatheredSurface(
         surface, contacts, seal_query_radius(surface, contacts, cup_radius_m, params))
     normals = footprint_normals(gathered, contacts, cup_radius_m)
+    approaches = -normals
+    if approaches_cam is not None:
+        given = np.asarray(approaches_cam, dtype=np.float64).reshape(-1, 3)
+        use = np.all(np.isfinite(given), axis=1)
+        approaches = np.where(use[:, None], given, approaches)
     scores = score_suction(
-        gathered, contacts, -normals, contact_coms(scene, instance, contacts),
+        gathered, contacts, approaches, contact_coms(scene, instance, contacts),
         scene.gravity_cam, cup_radius_m, obstacles=obstacles, params=params,
         chunk=max(1, len(contacts)),
     )
@@ -315,7 +322,7 @@ def verify_candidates(
     offsets = _tangent_offsets(base_normals, towards, params.refine_radius_m,
                                params.ring_points)
     tries = offsets.shape[1]
-    surface = DepthSurface(cloud.depth_m, cloud.intrinsics, cloud.valid_mask)
+    surface = scene.surface or DepthSurface(cloud.depth_m, cloud.intrinsics, cloud.valid_mask)
     guess = (contacts[:, None, :] + offsets).reshape(-1, 3)
     pts, uv, ok = _surface_at(surface.depth_m, surface.rays, cloud.intrinsics, guess)
     owner = np.repeat(np.arange(num), tries)
@@ -329,8 +336,7 @@ def verify_candidates(
         ok &= ~excluded_mask(transform_points(cloud.T_base_cam, pts), exclude)
         ok[::tries] = True  # the candidates themselves are outside already
     idx = np.flatnonzero(ok)
-    obstacles = SurfaceIndex(scene.obstacles_cam_m)
-    normals, sc = score_observed(surface, obstacles, scene, pts[idx], instance[owner[idx]],
+    normals, sc = score_observed(surface, scene.obstacles, scene, pts[idx], instance[owner[idx]],
                                  cup_radius_m, params.suction)
     # Best try per candidate: highest quality, the earliest (the candidate itself) on ties.
     order = np.lexsort((idx, -sc.quality, owner[idx]))
