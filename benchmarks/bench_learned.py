@@ -67,8 +67,8 @@ DEPTH_NOISE_M = 0.001
 DROPOUT_FRACTION = 0.02
 MAX_IMAGE_PIXELS = 4096 * 4096
 SEED = 0
-STAGES = ("decode", "backproject", "preprocess", "normals", "sample", "inference",
-          "postprocess", "total", "cpu")
+STAGES = ("decode", "backproject", "preprocess", "normals", "scene", "sample", "inference",
+          "verify", "postprocess", "total", "cpu")
 #: Level widths of the points-versus-time networks relative to N (the default config's
 #: 2048 -> 512 -> 128 centroids).
 LEVEL_FRACTIONS = (0.25, 0.0625)

@@ -12,7 +12,7 @@ instances with estimated centres of mass):
 3. Scores (``service.scoring.verify.score_observed``): seal on the full-resolution
    depth, wrench about the centre of mass of the contact's instance with gravity =
    -up, collision of the cup body with the observed scene; quality = seal * wrench *
-   (1 - collision). Candidates with zero quality are dropped.
+   (1 - collision). Candidates below ``min_quality`` (0 by default: none) are dropped.
 
 The predictor then verifies and refines the best of them (``service.scoring.verify``),
 as it does for every policy.
@@ -32,7 +32,7 @@ from service.geometry.preprocess import Cloud, PreprocessParams
 from service.geometry.sampling import farthest_point_sampling
 from service.scene import Scene, build_scene
 from service.scene.model import WARN_UP_FROM_CAMERA, WARN_UP_FROM_PLANE
-from service.scoring.suction import DepthSurface, SuctionModelParams, SurfaceIndex
+from service.scoring.suction import DepthSurface, SuctionModelParams
 from service.scoring.verify import (
     GatheredSurface,
     footprint_normals,
@@ -82,7 +82,8 @@ class AnalyticParams:
 
     num_candidates: int = 256
     cup_radius_m: float = DEFAULT_CUP_RADIUS_M
-    #: Quality at or below this is not returned.
+    #: Quality below this is not returned. Zero-quality candidates stay by default:
+    #: verification may move them to a point that seals (an edge 5 mm away, say).
     min_quality: float = 0.0
     suction: SuctionModelParams = field(default_factory=SuctionModelParams)
 
@@ -154,15 +155,16 @@ class AnalyticPolicy:
         n = min(p.num_candidates, len(pool))
         picks = pool[farthest_point_sampling(cloud.points_cam_m[pool], n)]
         contacts = cloud.points_cam_m[picks].astype(np.float64)
-        surface = DepthSurface(cloud.depth_m, cloud.intrinsics, cloud.valid_mask)
+        surface = scene.surface or DepthSurface(cloud.depth_m, cloud.intrinsics,
+                                                cloud.valid_mask)
         normals, scores = score_observed(
-            surface, SurfaceIndex(scene.obstacles_cam_m), scene, contacts,
+            surface, scene.obstacles, scene, contacts,
             scene.instance_labels[picks], cup_radius_m, p.suction,
         )
-        good = scores.quality > p.min_quality
+        good = scores.quality >= p.min_quality
         timings["inference"] = (time.perf_counter() - start) * 1e3
         logger.debug(
-            "analytic: %d candidates, %d with quality > %g", n, int(good.sum()), p.min_quality
+            "analytic: %d candidates, %d with quality >= %g", n, int(good.sum()), p.min_quality
         )
         return PolicyCandidates(
             indices=picks[good].astype(np.int64),

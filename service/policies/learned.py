@@ -130,11 +130,17 @@ class FastPath:
     set, every k-th pixel is back-projected instead of the manifest's stride, which
     thins the cloud the voxel grid sees (a 5 mm voxel at 0.6 m spans about 5 pixels,
     so most voxels keep a point). Off (None) unless an operator trades fidelity for time.
+
+    ``scene_support``: skip the manifest's ``support_removal_m`` in preprocessing: the
+    network input is drawn from the scene model's instances, which already leave out
+    every point near the support (the scene finds the support once per request, so a
+    second RANSAC in preprocessing would only repeat it).
     """
 
     lazy_normals: bool = True
     bucket_fps: bool = True
     pixel_stride: int | None = None
+    scene_support: bool = True
 
 
 class LearnedPolicy:
@@ -161,6 +167,8 @@ class LearnedPolicy:
             serving = replace(serving, normal_method=NORMALS_DEFERRED)
         if self.fast_path.pixel_stride is not None:
             serving = replace(serving, pixel_stride=self.fast_path.pixel_stride)
+        if self.fast_path.scene_support:
+            serving = replace(serving, support_removal_m=0.0)
         self.preprocess_params = serving
         self.num_points = manifest.num_points
         #: The graph takes the object-context input (declared in the manifest).

@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 from scipy.sparse import coo_matrix
@@ -41,6 +42,7 @@ from service.geometry.camera import pixel_rays
 from service.geometry.plane import Plane, fit_plane_lstsq
 from service.geometry.preprocess import Cloud
 from service.geometry.transform import transform_points
+from service.scoring.suction import DepthSurface, SurfaceIndex
 
 WARN_UP_FROM_PLANE = (
     "camera_to_base not given: answering in the camera frame, with gravity taken "
@@ -93,7 +95,7 @@ class SceneParams:
     link_spacings: float = 2.5
     link_min_m: float = 0.01
     #: A crease concave by more than this angle separates two segments.
-    concave_tolerance_deg: float = 12.0
+    concave_tolerance_deg: float = 20.0
     #: Depth jump between central-difference neighbours that invalidates a normal.
     discontinuity_m: float = 0.015
     #: Bin walls: steep planes (more than ``wall_min_tilt_deg`` from up) holding at least
@@ -116,10 +118,15 @@ class SceneParams:
     #: Cells above the support closer than this belong to the same thing when deciding
     #: what the image border cuts.
     cut_link_m: float = 0.02
+    #: Holes up to this many cells wide (minus one) are bridged between close cells.
+    hole_bridge_cells: int = 4
     #: Components with fewer grid cells are noise, not objects.
     min_instance_cells: int = 20
     #: Cell of the support-plane raster used for the extruded centre of mass.
     com_cell_m: float = 0.005
+    #: The centre of mass is this blend of the footprint box's centre (1) and the
+    #: extruded visible surface's (0).
+    com_box_weight: float = 0.0
     ransac_seed: int = 0
 
 
@@ -167,6 +174,14 @@ class Scene:
     grid_stride: int
     obstacles_cam_m: np.ndarray
     warnings: tuple[str, ...]
+    #: The observed surface (full-resolution depth) the cup is judged on; None only in
+    #: the probe ``build_scene`` makes for its own lookups.
+    surface: DepthSurface | None = None
+
+    @cached_property
+    def obstacles(self) -> SurfaceIndex:
+        """``obstacles_cam_m`` behind a KD-tree, built once for every consumer."""
+        return SurfaceIndex(self.obstacles_cam_m)
 
     @property
     def gravity_cam(self) -> np.ndarray:
@@ -399,6 +414,23 @@ def _components(grid: _Grid, roi: np.ndarray, params: SceneParams, focal: float)
         near = np.where(known, ok_known, near & close)
         rows.append(ids[a][near])
         cols.append(ids[b][near])
+    # Bridges over holes: cells k apart along a row or column with nothing but missing
+    # depth between them (a shiny patch, a dropout streak) are linked when close in 3-D,
+    # so a patchy object stays one instance.
+    hole = ~grid.valid
+    for k in range(2, params.hole_bridge_cells + 1):
+        for axis in (0, 1):
+            a = (slice(None), slice(None, -k)) if axis else (slice(None, -k), slice(None))
+            b = (slice(None), slice(k, None)) if axis else (slice(k, None), slice(None))
+            gap = np.ones(roi[a].shape, dtype=bool)
+            for j in range(1, k):
+                m = (slice(None), slice(j, j - k)) if axis else (slice(j, j - k), slice(None))
+                gap &= hole[m]
+            with np.errstate(invalid="ignore"):
+                dist = np.linalg.norm(grid.points[b] - grid.points[a], axis=-1)
+                bridge = roi[a] & roi[b] & gap & (dist <= k * np.minimum(link[a], link[b]))
+            rows.append(ids[a][bridge])
+            cols.append(ids[b][bridge])
     r, c = np.concatenate(rows), np.concatenate(cols)
     graph = coo_matrix((np.ones(len(r), dtype=np.int8), (r, c)), shape=(h * w, h * w))
     _, labels = connected_components(graph, directed=False)
@@ -419,8 +451,8 @@ def _cut_by_border(grid: _Grid, above: np.ndarray, labels: np.ndarray, border: n
                    num: int, params: SceneParams) -> np.ndarray:
     """(num,) bool: instances that are part of something the image border cuts.
 
-    ``above`` (h, w) marks every cell above the support that is not a wall, before the
-    extent and height limits: a thing reaching out of the image (a robot's own hardware
+    ``above`` (h, w) marks every cell above the support, before the wall, extent and
+    height limits: a thing reaching out of the image (a robot's own hardware
     at the bottom of the view, say) is cut even where the limits trimmed the part of it
     that touches the border. Cells of ``above`` are linked to neighbours closer than
     ``cut_link_m``; an instance is cut when its cells' component reaches ``border``."""
@@ -444,6 +476,28 @@ def _cut_by_border(grid: _Grid, above: np.ndarray, labels: np.ndarray, border: n
     cut = np.zeros(num, dtype=bool)
     cut[labels[on][reach[comp[on]]]] = True
     return cut
+
+
+def _footprint_box(
+    local_xy: np.ndarray, heights: np.ndarray, labels: np.ndarray, num: int
+) -> np.ndarray:
+    """(num, 3) centre of each labelled point set's footprint box (plane coords e1, e2;
+    the rectangle along the footprint's principal axes) and half its top height: the
+    centre of mass of a box or a cylinder, standing or lying, seen from any side, where
+    the visible surface alone leans toward the faces the camera sees."""
+    out = np.zeros((num, 3))
+    for k in range(num):
+        xy = local_xy[labels == k]
+        if len(xy) < 3:
+            out[k, :2] = xy.mean(axis=0) if len(xy) else 0.0
+            continue
+        mid = xy.mean(axis=0)
+        _, vecs = np.linalg.eigh(np.cov((xy - mid).T))
+        uv = (xy - mid) @ vecs
+        centre = (uv.min(axis=0) + uv.max(axis=0)) / 2
+        out[k, :2] = mid + vecs @ centre
+        out[k, 2] = max(float(np.max(heights[labels == k])), 0.0) / 2
+    return out
 
 
 def _extruded_com(
@@ -546,9 +600,8 @@ def build_scene(cloud: Cloud, params: SceneParams | None = None) -> Scene:
             for normal, offset in walls:
                 # On the wall, or behind it as the camera sees it: outside the bin.
                 with np.errstate(invalid="ignore"):
-                    outside = (flat_pts @ normal + offset <= params.wall_distance_m).reshape(h, w)
-                roi &= ~outside
-                above &= ~outside
+                    dist = (flat_pts @ normal + offset).reshape(h, w)
+                roi &= ~(dist <= params.wall_distance_m)
     else:
         warnings.append(WARN_NO_SUPPORT)
         # Heights against the lowest visible point along up: the extrusion then goes down
@@ -567,6 +620,9 @@ def build_scene(cloud: Cloud, params: SceneParams | None = None) -> Scene:
     on = lab_flat >= 0
     com_local = _extruded_com(local[on], heights.reshape(-1)[on], lab_flat[on], num,
                               params.com_cell_m)
+    if params.com_box_weight > 0:
+        box = _footprint_box(local[on, :2], heights.reshape(-1)[on], lab_flat[on], num)
+        com_local = (1 - params.com_box_weight) * com_local + params.com_box_weight * box
     if support is not None:
         # Height above the support -> a position: the support's foot plus the height.
         com_up = com_local[:, 2] - support.offset  # n . p + d = height, n = up
@@ -637,4 +693,5 @@ def build_scene(cloud: Cloud, params: SceneParams | None = None) -> Scene:
         grid_stride=grid.stride,
         obstacles_cam_m=grid_pts.astype(np.float32),
         warnings=tuple(warnings),
+        surface=DepthSurface(cloud.depth_m, cloud.intrinsics, cloud.valid_mask),
     )
