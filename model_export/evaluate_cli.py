@@ -11,8 +11,9 @@ it asks the serving pipeline (the bundle loaded as the server loads it, no mask,
 workspace) for grasps on scenes of held-out real meshes rendered with a second sensor
 model (``--sensor second``; ``training`` for the training sensors, or both), judges them
 on the true meshes, scores the real frames of ``--real-frames``, measures the scene
-model's segmentation, and writes ``transfer.json``, ``transfer.md`` and
-``segmentation.png`` to ``--out`` (docs/EVALUATION.md).
+model's segmentation, and writes ``transfer.json``, ``transfer-summary.json``,
+``transfer.md`` and ``segmentation.png`` to ``--out`` (docs/EVALUATION.md); with
+``--baseline`` an earlier summary's figures beside the new ones (``comparison.md``).
 """
 
 from __future__ import annotations
@@ -57,6 +58,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     transfer.add_argument("--seed", type=int, default=None, help="scene seed (default: 2029)")
     transfer.add_argument("--no-segmentation", action="store_true",
                           help="skip the scene model's segmentation figures")
+    transfer.add_argument("--baseline", type=Path, default=None,
+                          help="an earlier transfer-summary.json (or transfer.json): print "
+                               "and write the figures before and after (comparison.md)")
 
 
 def run_transfer_command(args: argparse.Namespace) -> int:
@@ -95,6 +99,16 @@ def run_transfer_command(args: argparse.Namespace) -> int:
     if report.get("segmentation_rows"):
         print("\nscene model segmentation:")
         print(segmentation_table(report["segmentation_rows"]))
+    if args.baseline is not None:
+        import json
+
+        baseline = json.loads(Path(args.baseline).read_text())
+        sections = [f"## {sensor} sensor: before ({args.baseline}) and after\n\n"
+                    + rp.comparison_table(baseline, report, cfg.policies, sensor)
+                    for sensor in cfg.sensors]
+        comparison = "\n\n".join(sections) + "\n"
+        (out / "comparison.md").write_text(comparison)
+        print("\n" + comparison)
     print(f"\nwrote {out / 'transfer.json'} and {out / 'transfer.md'}")
     return 0
 

@@ -1,6 +1,7 @@
 """``run_transfer``: the whole transfer evaluation of one model bundle, written as
 ``transfer.json`` (settings, held-out objects, sensor constants, rows and every
-per-scene record) and ``transfer.md`` (the tables)."""
+per-scene record), ``transfer-summary.json`` (the same without the records) and
+``transfer.md`` (the tables)."""
 
 from __future__ import annotations
 
@@ -37,6 +38,8 @@ logger = logging.getLogger(__name__)
 POLICIES = ("learned", "analytic")
 #: Log progress every this many scenes.
 LOG_EVERY = 10
+SUMMARY_FILE = "transfer-summary.json"
+RECORD_KEYS = ("synthetic_records", "real_records")
 
 
 @dataclass(frozen=True)
@@ -128,8 +131,15 @@ def run_transfer(cfg: TransferConfig, out_dir: Path) -> dict:
     if segmenter is not None:
         report.update(segmenter.finish(out_dir))
     (out_dir / "transfer.json").write_text(json.dumps(report, indent=1, default=str) + "\n")
+    (out_dir / SUMMARY_FILE).write_text(json.dumps(summary(report), indent=1, default=str) + "\n")
     (out_dir / "transfer.md").write_text(markdown(report))
     return report
+
+
+def summary(report: dict) -> dict:
+    """The report without its per-scene and per-frame records (a baseline to compare
+    a later run with: ``report.comparison_table``)."""
+    return {k: v for k, v in report.items() if k not in RECORD_KEYS}
 
 
 def markdown(report: dict) -> str:

@@ -45,6 +45,16 @@ def test_transfer_command_writes_tables_of_judged_answers(mesh_dir, tmp_path, ca
     assert sum(single["top1_failures"].values()) == 1 - single["top1_success"]
     assert "| second | single | learned | 1 |" in (out / "transfer.md").read_text()
     assert "held-out real meshes" in capsys.readouterr().out
+    summary = json.loads((out / "transfer-summary.json").read_text())
+    assert "synthetic_records" not in summary
+    assert summary["synthetic_rows"] == report["synthetic_rows"]
+    # A later run compared with this one as its baseline.
+    again = tmp_path / "again"
+    assert main(["--transfer", "--scenes-single", "1", "--scenes-clutter", "0",
+                 "--real-frames", "none", "--no-segmentation", "--meshes", str(mesh_dir),
+                 "--baseline", str(out / "transfer-summary.json"), "--out", str(again)]) == 0
+    comparison = (again / "comparison.md").read_text()
+    assert "| single object, top-1 success |" in comparison
 
 
 def test_the_same_seed_gives_the_same_scenes_and_answers(mesh_dir, tmp_path):
