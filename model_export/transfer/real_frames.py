@@ -81,7 +81,8 @@ def read_deci_mm_png(path: Path, bit_rotation: int = 0) -> np.ndarray:
     circular right shift by ``bit_rotation`` bits."""
     raw = np.asarray(Image.open(path)).astype(np.uint32)
     if bit_rotation:
-        raw = ((raw >> bit_rotation) | (raw << (16 - bit_rotation))) & 0xFFFF
+        right, left = np.uint32(bit_rotation), np.uint32(16 - bit_rotation)
+        raw = ((raw >> right) | (raw << left)) & np.uint32(0xFFFF)
     return _nan_zero(raw.astype(np.float32) * DECI_MM_M)
 
 
@@ -178,7 +179,8 @@ def gqcnn_frames(root: Path) -> list[RealFrame]:
 def _cam_info_matrices(text: str) -> dict[str, np.ndarray]:
     """``# title`` -> the matrix of numbers below it, from an APC ``cam.info.txt``."""
     out: dict[str, np.ndarray] = {}
-    title, rows = None, []
+    title: str | None = None
+    rows: list[list[float]] = []
     for line in [*text.splitlines(), "#"]:
         if line.startswith("#"):
             if title is not None and rows:

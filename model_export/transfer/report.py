@@ -145,13 +145,14 @@ def real_frame_table(records: list[dict]) -> str:
         first = next(iter(by_policy.values()))
         cells = [name, first["extrinsics"], first["mask_source"]]
         for p in policies:
-            r = by_policy.get(p)
-            if r is None:
+            answer = by_policy.get(p)
+            if answer is None:
                 cells += ["–", "–", "–"]
                 continue
-            top1 = "yes" if r["on_object"][:1] == [True] else "no"
-            best = max(r["scores"]) if r["scores"] else None
-            cells += [top1, f"{r['top5_off_object']} / {r['num_grasps']}", _num(best, "{:.2f}")]
+            top1 = "yes" if answer["on_object"][:1] == [True] else "no"
+            best = max(answer["scores"]) if answer["scores"] else None
+            cells += [top1, f"{answer['top5_off_object']} / {answer['num_grasps']}",
+                      _num(best, "{:.2f}")]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
