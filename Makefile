@@ -5,7 +5,7 @@ PORT ?= 8000
 HOST ?= 127.0.0.1
 BIN := $(VENV)/bin
 
-.PHONY: install install-dev serve test lint bench clean system-deps test-deps
+.PHONY: install install-dev serve test lint bench clean system-deps test-deps browser-deps
 
 # The service imports Open3D, whose Debian wheels need libusb-1.0 at import time.
 system-deps:
@@ -36,6 +36,21 @@ test-deps:
 		echo "(install them as root, e.g. 'sudo apt-get install postgresql')."; \
 	fi
 
+# The viewer's and /docs' browser tests drive Debian's headless Chromium through its
+# chromedriver (no browser download at run time); without them those tests are skipped.
+browser-deps:
+	@if command -v chromium >/dev/null 2>&1 && command -v chromedriver >/dev/null 2>&1; then :; \
+	elif [ "$$(id -u)" = "0" ] && command -v apt-get >/dev/null 2>&1; then \
+		echo "Installing chromium and chromium-driver (for the browser tests) with apt-get"; \
+		(apt-get install -y -qq --no-install-recommends chromium chromium-driver >/dev/null 2>&1 || \
+		 (apt-get update -qq >/dev/null 2>&1 && \
+		  apt-get install -y -qq --no-install-recommends chromium chromium-driver >/dev/null 2>&1)) || \
+		echo "apt-get could not install chromium; the browser tests will be skipped"; \
+	else \
+		echo "No chromium + chromedriver: the browser tests will be skipped"; \
+		echo "(install them as root, e.g. 'sudo apt-get install chromium chromium-driver')."; \
+	fi
+
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
@@ -46,7 +61,7 @@ install: system-deps $(BIN)/python
 		$(BIN)/pip install -q -e '.[service]' && touch $(VENV)/.installed-service; fi
 
 # Everything the tests need: training extra (torch pinned), dev tools.
-install-dev: system-deps test-deps $(BIN)/python
+install-dev: system-deps test-deps browser-deps $(BIN)/python
 	@if [ ! -f $(VENV)/.installed-dev ] || [ pyproject.toml -nt $(VENV)/.installed-dev ]; then \
 		$(BIN)/pip install -q -e '.[dev]' && touch $(VENV)/.installed-dev $(VENV)/.installed-service; fi
 

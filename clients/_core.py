@@ -46,6 +46,9 @@ from service.schemas import (
     Intrinsics,
     PredictRequest,
     PredictResponse,
+    ScorePoint,
+    ScoreRequest,
+    ScoreResponse,
     Workspace,
 )
 
@@ -54,6 +57,7 @@ logger = logging.getLogger(__name__)
 # --------------------------------------------------------------------------- wire constants
 
 PREDICT_PATH = "/v1/predict"
+SCORE_PATH = "/v1/score"
 HEALTH_PATH = "/healthz"
 READY_PATH = "/readyz"
 MODELS_PATH = "/v1/models"
@@ -424,6 +428,104 @@ def feedback_stats_path(
 def recorded_answer_path(request_id: str) -> str:
     """``/v1/requests/{request_id}``, the id escaped for the path."""
     return f"{REQUESTS_PATH}/{urllib.parse.quote(request_id, safe='')}"
+
+
+def as_score_points(
+    points: Iterable[Any] | None = None,
+    *,
+    pixels: Any = None,
+    positions: Any = None,
+    approaches: Any = None,
+) -> list[ScorePoint]:
+    """The queries of a score request: ``points`` (:class:`ScorePoint` or mappings with
+    ``pixel`` / ``position`` / ``approach``), then ``pixels`` (M, 2) [u, v] and
+    ``positions`` (M, 3) metres in the answer's frame; ``approaches`` (M, 3), when given,
+    go with ``pixels`` or ``positions`` (whichever was given) row by row."""
+    out = [p if isinstance(p, ScorePoint) else ScorePoint.model_validate(dict(p))
+           for p in (points or ())]
+    given = []
+    if pixels is not None:
+        given = [{"pixel": _vec(row, 2, "pixels")} for row in np.asarray(pixels, float)
+                 .reshape(-1, 2)]
+    if positions is not None:
+        if given:
+            raise ValueError("give pixels or positions, not both (use points= to mix)")
+        given = [{"position": _vec(row, 3, "positions")} for row in np.asarray(positions, float)
+                 .reshape(-1, 3)]
+    if approaches is not None:
+        rows = np.asarray(approaches, float).reshape(-1, 3)
+        if len(rows) != len(given):
+            raise ValueError(f"{len(rows)} approaches for {len(given)} pixels/positions")
+        for query, row in zip(given, rows, strict=True):
+            query["approach"] = _vec(row, 3, "approaches")
+    return out + [ScorePoint.model_validate(q) for q in given]
+
+
+def build_score_request(
+    depth: Any,
+    intrinsics: Intrinsics | Mapping[str, Any],
+    camera_to_base: Any = None,
+    points: Iterable[Any] | None = None,
+    *,
+    pixels: Any = None,
+    positions: Any = None,
+    approaches: Any = None,
+    encoding: DepthEncoding | None = None,
+    scale: float | None = None,
+    model: str | None = None,
+    mask: Any = None,
+    workspace: Any = None,
+    depth_range: Sequence[float] | None = None,
+    cup_radius: float | None = None,
+    include_scene: bool = False,
+) -> ScoreRequest:
+    """Build and validate the body of ``POST /v1/score`` (see :func:`as_score_points` for
+    the queries, :func:`build_predict_request` for the frame and options)."""
+    base = build_predict_request(
+        depth, intrinsics, camera_to_base, encoding=encoding, scale=scale, model=model,
+        mask=mask, workspace=workspace, depth_range=depth_range, cup_radius=cup_radius)
+    fields = {name: getattr(base, name) for name in base.model_fields_set
+              if name in ScoreRequest.model_fields and name not in ("top_k", "policy")}
+    fields["depth"] = base.depth
+    return ScoreRequest(
+        **fields,
+        points=as_score_points(points, pixels=pixels, positions=positions,
+                               approaches=approaches),
+        include_scene=include_scene,
+    )
+
+
+def encode_score_body(
+    depth: Any,
+    intrinsics: Intrinsics | Mapping[str, Any],
+    camera_to_base: Any = None,
+    points: Iterable[Any] | None = None,
+    **options: Any,
+) -> bytes:
+    """:func:`build_score_request` as the JSON bytes to POST."""
+    request = build_score_request(depth, intrinsics, camera_to_base, points, **options)
+    return request.model_dump_json(exclude_none=True).encode("utf-8")
+
+
+def parse_score_response(response: httpx.Response) -> ScoreResponse:
+    """Parse a 200 answer of ``/v1/score``."""
+    return parse_model(response, ScoreResponse)
+
+
+class ScoreKwargs(TypedDict, total=False):
+    """Keyword options of ``score``: those of :func:`build_score_request`."""
+
+    pixels: Any
+    positions: Any
+    approaches: Any
+    encoding: DepthEncoding
+    scale: float
+    model: str
+    mask: Any
+    workspace: Any
+    depth_range: Sequence[float]
+    cup_radius: float
+    include_scene: bool
 
 
 class PredictKwargs(TypedDict, total=False):

@@ -28,12 +28,12 @@ from clients.errors import APIConnectionError, APIError, GraspClientError
 from clients.extrinsics import load_extrinsics
 from clients.intrinsics import load_intrinsics
 from clients.sync_client import GraspClient
-from clients.table import format_grasp_table, format_models_table
+from clients.table import format_grasp_table, format_models_table, format_score_table
 from service.schemas import DEFAULT_DEPTH_SCALE, DEFAULT_TOP_K, MAX_TOP_K
 
 PROG = "suction-grasp"
 COMMAND_GROUP = "suction_grasp.commands"
-BUILTIN_COMMANDS = ("predict", "health", "models")
+BUILTIN_COMMANDS = ("predict", "score", "health", "models")
 
 EXIT_OK = 0
 EXIT_API_ERROR = 1
@@ -150,6 +150,45 @@ def _add_predict(subparsers: Any, parent: argparse.ArgumentParser) -> None:
     p.set_defaults(func=_run_predict)
 
 
+def _floats(count: int) -> Callable[[str], list[float]]:
+    def parse(text: str) -> list[float]:
+        try:
+            values = [float(v) for v in text.replace(",", " ").split()]
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected {count} numbers, got {text!r}") from None
+        if len(values) != count:
+            raise argparse.ArgumentTypeError(f"expected {count} numbers, got {text!r}")
+        return values
+
+    return parse
+
+
+def _add_score(subparsers: Any, parent: argparse.ArgumentParser) -> None:
+    p = subparsers.add_parser(
+        "score",
+        parents=[parent],
+        help="how good is a suction at given points",
+        description="Send a depth image and points (pixels or positions) and print each "
+        "point's seal, wrench, collision, quality and learned score.",
+    )
+    p.add_argument("depth", metavar="DEPTH", help="depth image, as for predict")
+    p.add_argument("--intrinsics", required=True, metavar="FILE", help="as for predict")
+    p.add_argument("--extrinsics", metavar="FILE", help="as for predict")
+    p.add_argument("--scale", type=_positive_float, default=None, help="as for predict")
+    p.add_argument("--pixel", action="append", type=_floats(2), default=[], metavar="U,V",
+                   help="a pixel to score (repeatable)")
+    p.add_argument("--position", action="append", type=_floats(3), default=[],
+                   metavar="X,Y,Z", help="a position in the answer's frame (repeatable)")
+    p.add_argument("--approach", type=_floats(3), default=None, metavar="X,Y,Z",
+                   help="approach direction for every point (default: -normal)")
+    p.add_argument("--model", default=None, help="name of a loaded model")
+    p.add_argument("--mask", metavar="FILE", help="ROI image, nonzero = may be grasped")
+    p.add_argument("--cup-radius", type=_positive_float, metavar="M")
+    p.add_argument("--request-id", default=None, help="sent as X-Request-ID")
+    p.add_argument("--json", action="store_true", help="print the response as JSON")
+    p.set_defaults(func=_run_score)
+
+
 def _add_health(subparsers: Any, parent: argparse.ArgumentParser) -> None:
     p = subparsers.add_parser("health", parents=[parent], help="is the service alive and ready")
     p.set_defaults(func=_run_health)
@@ -181,6 +220,7 @@ def build_parser(*, load_plugins: bool = True) -> argparse.ArgumentParser:
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     parent = _connection_options()
     _add_predict(subparsers, parent)
+    _add_score(subparsers, parent)
     _add_health(subparsers, parent)
     _add_models(subparsers, parent)
     if load_plugins:
@@ -252,6 +292,31 @@ def _run_predict(args: argparse.Namespace) -> int:
         except (OSError, ValueError) as exc:
             raise CommandError(f"cannot write overlay {args.overlay}: {exc}") from exc
         print(f"overlay written to {args.overlay}", file=sys.stderr)
+    return EXIT_OK
+
+
+def _run_score(args: argparse.Namespace) -> int:
+    if not args.pixel and not args.position:
+        raise CommandError("give at least one --pixel or --position")
+    depth, intrinsics, camera_to_base, mask = _load_inputs(args)
+    scale = args.scale if args.scale is not None else (
+        DEFAULT_DEPTH_SCALE if depth.dtype.kind in "iu" else 1.0)
+    approach = {"approach": args.approach} if args.approach is not None else {}
+    points = ([{"pixel": p, **approach} for p in args.pixel]
+              + [{"position": p, **approach} for p in args.position])
+    options: dict[str, Any] = {"scale": scale}
+    for name in ("model", "cup_radius"):
+        if getattr(args, name) is not None:
+            options[name] = getattr(args, name)
+    if mask is not None:
+        options["mask"] = mask
+    with _make_client(args) as client:
+        try:
+            result = client.score(depth, intrinsics, camera_to_base, points,
+                                  request_id=args.request_id, **options)
+        except ValueError as exc:
+            raise CommandError(f"invalid request: {exc}") from exc
+    print(result.model_dump_json(indent=2) if args.json else format_score_table(result))
     return EXIT_OK
 
 

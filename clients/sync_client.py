@@ -10,7 +10,7 @@ import datetime
 import logging
 import os
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from types import TracebackType
 from typing import Any, Literal, Unpack
 
@@ -30,6 +30,7 @@ from service.schemas import (
     ModelsResponse,
     PredictResponse,
     RecordedAnswer,
+    ScoreResponse,
 )
 
 logger = logging.getLogger(__name__)
@@ -179,6 +180,35 @@ class GraspClient:
         body = _core.encode_predict_body(depth, intrinsics, camera_to_base, **options)
         response = self._send("POST", _core.PREDICT_PATH, content=body, request_id=request_id)
         return _core.parse_predict_response(_core.checked(response))
+
+    def score(
+        self,
+        depth: Any,
+        intrinsics: Intrinsics | Mapping[str, Any],
+        camera_to_base: Any = None,
+        points: Iterable[Any] | None = None,
+        *,
+        request_id: str | None = None,
+        **options: Unpack[_core.ScoreKwargs],
+    ) -> ScoreResponse:
+        """How good is a suction at each given point (``POST /v1/score``).
+
+        Args:
+            depth, intrinsics, camera_to_base: the frame, as for ``predict``.
+            points: :class:`~service.schemas.ScorePoint` or mappings (``pixel`` or
+                ``position``, optionally ``approach``); or use ``pixels=`` (M, 2) /
+                ``positions=`` (M, 3) in the answer's frame, with ``approaches=`` (M, 3).
+            **options: ``model``, ``mask``, ``workspace``, ``depth_range``,
+                ``cup_radius``, ``include_scene``, ``encoding``, ``scale``.
+
+        Returns:
+            One entry per query, in order: the contact scored, seal, wrench, quality,
+            collision, instance, and the learned ``score`` (None without a scorer);
+            ``valid`` False with a ``reason`` for a query off every surface.
+        """
+        body = _core.encode_score_body(depth, intrinsics, camera_to_base, points, **options)
+        response = self._send("POST", _core.SCORE_PATH, content=body, request_id=request_id)
+        return _core.parse_score_response(_core.checked(response))
 
     def health(self) -> HealthResponse:
         """``GET /healthz``: the process is alive."""

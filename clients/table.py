@@ -5,7 +5,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 from clients.types import PredictResult
-from service.schemas import ModelsResponse
+from service.schemas import ModelsResponse, ScoreResponse
 
 #: Decimals of metres (millimetre resolution) and of unit vectors.
 POSITION_DECIMALS = 3
@@ -70,6 +70,39 @@ def format_grasp_table(result: PredictResult) -> str:
         summary += f"; {total_ms:.1f} ms"
     summary += f"; request {result.request_id}"
     lines.append(summary)
+    lines.extend(f"warning: {w}" for w in result.warnings)
+    return "\n".join(lines)
+
+
+def _number(value: float | None) -> str:
+    return "-" if value is None else f"{value:.{SCORE_DECIMALS}f}"
+
+
+def format_score_table(result: ScoreResponse) -> str:
+    """One row per scored point: learned score, seal, wrench, quality, collision,
+    instance, the contact's position and pixel, or why the point was not scored."""
+    headers = ["#", "score", "seal", "wrench", "quality", "collision", "instance",
+               f"position [m, {result.frame}]", "pixel (u, v)"]
+    rows = []
+    for s in result.scores:
+        if not s.valid:
+            rows.append([str(s.index), "-", "-", "-", "-", "-", "-",
+                         f"not scored: {s.reason}", ""])
+            continue
+        rows.append([
+            str(s.index), _number(s.score), _number(s.seal), _number(s.wrench),
+            _number(s.quality), "yes" if s.collision else "no",
+            "-" if s.instance is None else str(s.instance),
+            _vector(s.position or (), POSITION_DECIMALS),
+            " ".join(f"{p:.{PIXEL_DECIMALS}f}" for p in (s.pixel or ())),
+        ])
+    lines = [format_columns(headers, rows, [True] * 7 + [False, False])]
+    scorer = f"scorer {result.scorer.name} {result.scorer.version}" if result.scorer \
+        else "no learned scorer loaded"
+    total_ms = result.timings_ms.get("total")
+    lines.append(f"{len(result.scores)} points in the {result.frame} frame; {scorer}"
+                 + (f"; {total_ms:.1f} ms" if total_ms is not None else "")
+                 + f"; request {result.request_id}")
     lines.extend(f"warning: {w}" for w in result.warnings)
     return "\n".join(lines)
 

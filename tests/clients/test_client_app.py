@@ -206,6 +206,46 @@ def test_cli_predict_through_the_real_app(bridge, tmp_path, capsys):
     assert "position [m, base]" in out and (tmp_path / "o.png").is_file()
 
 
+# --------------------------------------------------------------------------- score
+
+CENTRE = [float(WIDTH // 2), float(HEIGHT // 2)]
+
+
+def test_sync_client_scores_points_and_says_why_one_is_off_the_image(client):
+    with client:
+        result = client.score(DEPTH_MM, INTRINSICS, T_BASE_CAM,
+                              [{"pixel": CENTRE}, {"pixel": [1e4, 1e4]}])
+    assert [s.valid for s in result.scores] == [True, False]
+    assert result.scores[1].reason == "outside the image" and result.scores[1].seal is None
+
+
+def test_cli_score_through_the_real_app(bridge, tmp_path, capsys):
+    depth_path, k_path, t_path = tmp_path / "d.png", tmp_path / "K.txt", tmp_path / "T.txt"
+    Image.fromarray(DEPTH_MM).save(depth_path)
+    np.savetxt(k_path, K)
+    np.savetxt(t_path, T_BASE_CAM)
+    code = cli.main(["score", str(depth_path), "--intrinsics", str(k_path), "--extrinsics",
+                     str(t_path), "--pixel", f"{CENTRE[0]},{CENTRE[1]}", "--position",
+                     "0,0,5"], transport=Borrowed(bridge))
+    out, err = capsys.readouterr()
+    assert code == 0, err
+    assert "seal" in out and "not scored: behind the camera" in out
+
+
+def test_async_client_scores_the_box_top():
+    async def run():
+        app = create_app(Settings())
+        async with app.router.lifespan_context(app):
+            transport = httpx.ASGITransport(app)
+            async with AsyncGraspClient("http://grasp.test", transport=transport) as client:
+                return await client.score(DEPTH_MM, INTRINSICS, T_BASE_CAM, pixels=[CENTRE])
+
+    (score,) = asyncio.run(run()).scores
+    assert score.valid and score.seal is not None and score.seal > 0.5
+    assert score.position is not None and abs(score.position[2] - BOX_TOP_M) < SURFACE_TOL_M
+    assert score.approach is not None and score.approach[2] < -0.99
+
+
 def test_async_client_through_asgi_transport(app):
     async def run():
         async with app.router.lifespan_context(app):
@@ -270,3 +310,4 @@ def test_closed_port_raises_connection_error_after_retries():
     with client, pytest.raises(APIConnectionError, match="cannot reach"):
         client.health()
     assert len(sleeps) == 2
+
