@@ -108,6 +108,9 @@ def resolve_contacts(
             uv = project(given_cam[None], cloud.intrinsics)[0]
         else:
             uv = np.asarray(query.pixel_uv, dtype=np.float64)
+        if not np.all(np.isfinite(uv)) or np.any(np.abs(uv) > max(w, h) * 2):
+            reasons[i] = REASON_OUTSIDE_IMAGE
+            continue
         u, v = int(np.rint(uv[0])), int(np.rint(uv[1]))
         if not (0 <= u < w and 0 <= v < h):
             reasons[i] = REASON_OUTSIDE_IMAGE
