@@ -162,7 +162,9 @@ def score_points(
     idx = np.flatnonzero(valid)
     if len(idx):
         assert cloud.depth_m is not None and cloud.intrinsics is not None
-        surface = DepthSurface(cloud.depth_m, cloud.intrinsics, cloud.valid_mask)
+        # The surface verification scores on: the scene's own, when it carries one.
+        surface = getattr(scene, "surface", None) or DepthSurface(
+            cloud.depth_m, cloud.intrinsics, cloud.valid_mask)
         obstacles = SurfaceIndex(scene.obstacles_cam_m)
         instance[idx] = scene.instance_at_pixels(pixels[idx])
         T_cam_base = np.linalg.inv(cloud.T_base_cam)

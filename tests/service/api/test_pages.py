@@ -34,7 +34,7 @@ def test_page_loads_every_script_and_style_from_the_service_itself(client, path)
 
 
 def test_unknown_assets_are_404_with_the_error_body(client, h) -> None:
-    h.assert_error(client.get("/docs/assets/../../etc/passwd"), 404)
+    h.assert_error(client.get("/docs/assets/%2e%2e%2fpyproject.toml"), 404, "not_found")
     h.assert_error(client.get("/docs/assets/nope.js"), 404, "not_found")
     h.assert_error(client.get("/viewer/static/nope.js"), 404, "not_found")
 

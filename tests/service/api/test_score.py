@@ -9,6 +9,7 @@ import pytest
 from service.api import create_app
 from service.geometry.camera import CameraIntrinsics
 from service.geometry.synthetic import box_and_cylinder_scene, look_at, render_depth
+from service.geometry.transform import transform_points
 from service.policies.analytic import AnalyticPolicy
 from service.predictor import Predictor
 from service.schemas import ScoreResponse
@@ -18,11 +19,13 @@ from service.types import PredictParams
 
 INTRINSICS = CameraIntrinsics(fx=120.0, fy=120.0, cx=79.5, cy=59.5, width=160, height=120)
 EYE_M = np.array([0.0, -0.3, 0.7])
-#: Seal and wrench of a predicted grasp, re-scored at its pixel by /v1/score, agree to
-#: this: the same contact, instance, footprint and centre of mass; only the batch differs
-#: (the seal's neighbourhood gather is sized for the widest contact of a batch), which
-#: moves the seal by float rounding (measured: 2.6e-9).
+#: Seal and wrench of a predicted grasp whose contact is a depth reading, re-scored at its
+#: pixel by /v1/score, agree to this (same contact, instance, footprint, surface).
 AGREEMENT_TOLERANCE = 1e-6
+#: A grasp left at its original candidate sits on a voxel centroid, a fraction of a
+#: millimetre from the reading of its pixel, which is what score scores.
+SNAP_M = 1e-3
+SNAP_TOLERANCE = 0.05
 
 
 @pytest.fixture(scope="module")
@@ -62,8 +65,14 @@ def test_score_reproduces_the_seal_and_wrench_of_predicted_grasps(frame) -> None
     assert points.valid.all()
     seal = np.array([g.seal for g in prediction.grasps])
     wrench = np.array([g.wrench for g in prediction.grasps])
-    assert np.max(np.abs(points.seal - seal)) <= AGREEMENT_TOLERANCE
-    assert np.max(np.abs(points.wrench - wrench)) <= AGREEMENT_TOLERANCE
+    contacts = transform_points(T, points.contacts_cam_m)
+    moved = np.linalg.norm(contacts - [g.position_m for g in prediction.grasps], axis=1)
+    same = moved < 1e-9
+    assert same.any() and np.all(moved <= SNAP_M)
+    assert np.max(np.abs(points.seal - seal)[same]) <= AGREEMENT_TOLERANCE
+    assert np.max(np.abs(points.wrench - wrench)[same]) <= AGREEMENT_TOLERANCE
+    assert np.max(np.abs(points.seal - seal)) <= SNAP_TOLERANCE
+    assert np.max(np.abs(points.wrench - wrench)) <= SNAP_TOLERANCE
     assert list(points.instance) == [g.instance for g in prediction.grasps]
 
 
@@ -80,8 +89,8 @@ def test_score_answers_pixels_and_positions_on_the_predicted_contacts(client, h,
     assert body.frame == "base" and [s.index for s in body.scores] == list(range(len(points)))
     for grasp, score in zip(grasps + grasps[:1], body.scores, strict=True):
         assert score.valid and score.score is None  # no scorer without a model bundle
-        np.testing.assert_allclose(score.position, grasp["position"], atol=1e-6)
-        np.testing.assert_allclose(score.normal, grasp["normal"], atol=1e-6)
+        np.testing.assert_allclose(score.position, grasp["position"], atol=SNAP_M)
+        np.testing.assert_allclose(score.normal, grasp["normal"], atol=SNAP_TOLERANCE)
         np.testing.assert_allclose(score.approach, np.negative(score.normal), atol=1e-9)
         assert score.quality == pytest.approx(score.seal * score.wrench * (not score.collision))
         assert score.instance == grasp["instance"]
