@@ -22,6 +22,7 @@ import logging
 import tempfile
 from datetime import UTC, datetime
 from pathlib import Path
+from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
@@ -137,11 +138,13 @@ def _specs(onnx_bytes: bytes) -> tuple[list[TensorSpec], list[TensorSpec]]:
     return ([spec(a) for a in session.get_inputs()], [spec(a) for a in session.get_outputs()])
 
 
-def export_single_point(checkpoint_path: Path, out_dir: Path, data_root: Path,
+def export_single_point(checkpoint_path: Path, out_dir: Path, data_root: Path | None,
                         split: str = "val", name: str = DEFAULT_NAME) -> SinglePointManifest:
-    """Export, check parity, write and reload the bundle; returns its manifest."""
+    """Export, check parity, write and reload the bundle; returns its manifest. Parity
+    runs on ``data_root``/``split`` scenes, or on synthetic clouds without a data root."""
     from model_export.dataset import ShardDataset
     from model_export.evaluate import load_module
+    from model_export.export import synthetic_scenes
     from service.geometry.preprocess import PreprocessParams
 
     module, cfg, checkpoint = load_module(checkpoint_path)
@@ -149,11 +152,24 @@ def export_single_point(checkpoint_path: Path, out_dir: Path, data_root: Path,
         raise ExportError(f"{checkpoint_path} has no single-point scorer")
     model = ProbabilityScorer(module.single_point).eval()
     num_points = cfg.backbone.num_points
-    dataset = ShardDataset(data_root, split)
-    records = [dataset[i] for i in range(min(len(dataset), PARITY_SCENES))]
+    records: list[Any]
+    if data_root is not None:
+        dataset = ShardDataset(data_root, split)
+        records = [dataset[i] for i in range(min(len(dataset), PARITY_SCENES))]
+        source = f"dataset:{split}"
+        card: dict[str, Any] = dict(dataset.card)
+        card_path: Path | None = data_root / DATASET_CARD_FILE
+        if card_path is not None and card_path.is_file():
+            card = json.loads(card_path.read_text())
+        else:
+            card_path = None
+    else:
+        records = [SimpleNamespace(points_base_m=s.points_m, normals_base=s.normals)
+                   for s in synthetic_scenes(num_points, PARITY_SCENES)]
+        source, card, card_path = "synthetic", {}, None
     inputs = parity_inputs(records, num_points)
     if not inputs:
-        raise ExportError(f"no parity scenes with {num_points} points in {data_root}/{split}")
+        raise ExportError(f"no parity scenes with {num_points} points ({source})")
     errors, chosen = [], None
     for exact in (False, True):
         for optimize in (True, False):
@@ -171,8 +187,6 @@ def export_single_point(checkpoint_path: Path, out_dir: Path, data_root: Path,
     if chosen is None:
         raise ParityError(" | ".join(errors))
     onnx_bytes, worst, optimize, exact = chosen
-    card_path = data_root / DATASET_CARD_FILE
-    card = json.loads(card_path.read_text()) if card_path.is_file() else dict(dataset.card)
     preprocess = PreprocessParams.from_dict(dict(card.get("preprocess") or {})).to_dict() \
         if card.get("preprocess") else PreprocessParams(num_points=num_points).to_dict()
     preprocess["num_points"] = num_points
@@ -196,14 +210,14 @@ def export_single_point(checkpoint_path: Path, out_dir: Path, data_root: Path,
         cup_radius_m=float(card.get("cup_radius_m") or 0.01),
         training_config=cfg.to_dict(), training_config_sha256=canonical_json_sha256(
             cfg.to_dict()),
-        dataset_card_sha256=(sha256_file(card_path) if card_path.is_file()
-                             else canonical_json_sha256(card)),
+        dataset_card_sha256=(sha256_file(card_path) if card_path is not None
+                             else canonical_json_sha256(card) if card else None),
         metrics=metrics,
         metrics_source=(f"the checkpoint's last validation pass (split "
                         f"`{cfg.data.val_split}`, step {checkpoint.get('step', '?')})"),
         opset=EXPORT_OPSET, onnxruntime_version=ort.__version__,
         torch_version=torch.__version__,
-        parity=SinglePointParity(scenes=len(inputs), source=f"dataset:{split}",
+        parity=SinglePointParity(scenes=len(inputs), source=source,
                                  max_abs_score_diff=worst, tolerance=PARITY_TOLERANCE),
         training={"step": checkpoint.get("step"), "optimized_graph": optimize,
                   "exact_distances": exact},
@@ -244,7 +258,8 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n", 1)[0])
     parser.add_argument("--checkpoint", type=Path, required=True)
     parser.add_argument("--out", type=Path, required=True)
-    parser.add_argument("--data", type=Path, required=True)
+    parser.add_argument("--data", type=Path, default=None,
+                        help="shard root for the parity scenes (default: synthetic clouds)")
     parser.add_argument("--split", default="val")
     parser.add_argument("--name", default=DEFAULT_NAME)
     args = parser.parse_args(argv)
