@@ -42,7 +42,10 @@ DEFAULT_DEPTH_DIR = Path(__file__).resolve().parents[2].parent / "shared" / "dat
 DECI_MM_M = 1e-4
 #: APC depth PNGs are circularly shifted right by this many bits (SOURCE.md).
 APC_BIT_ROTATION = 3
-DIFFERENCE_M = 0.01
+#: Nearer than the empty scene by this much is an object: 5 mm, ten times the frames'
+#: plane-fit residual (SOURCE.md), and under the 1 cm thickness of the scissors in the
+#: parallel-jaw bin, which a 1 cm threshold left out of the mask.
+DIFFERENCE_M = 0.005
 DIFFERENCE_WINDOW_PX = 2
 MIN_COMPONENT_PX = 150
 #: Floor plane of the empty container: RANSAC inlier distance and seed; things count as

@@ -34,6 +34,7 @@ from dataclasses import dataclass
 from functools import cached_property
 
 import numpy as np
+from scipy import ndimage
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import ConvexHull, QhullError
@@ -80,6 +81,9 @@ class SceneParams:
     support_min_fraction: float = 0.08
     #: A plane with more than this fraction of the frame beneath it is not a support.
     support_max_below_fraction: float = 0.05
+    #: With extrinsics the tilt limit already says "floor"; what lies below it may be
+    #: more (a shelf seen from outside shows the level beneath).
+    support_max_below_fraction_up_known: float = 0.15
     ransac_iterations: int = 256
     ransac_subsample: int = 2000
     #: Without extrinsics, planes with at least this share of the best one's inliers
@@ -120,6 +124,10 @@ class SceneParams:
     cut_link_m: float = 0.02
     #: Holes up to this many cells wide (minus one) are bridged between close cells.
     hole_bridge_cells: int = 4
+    #: The observed surface the cup is judged on is averaged over a (2r+1)^2 pixel
+    #: window (r = this) where the window holds no edge (depth span under the step).
+    surface_smoothing_px: int = 1
+    smoothing_max_step_m: float = 0.008
     #: Components with fewer grid cells are noise, not objects.
     min_instance_cells: int = 20
     #: Cell of the support-plane raster used for the extruded centre of mass.
@@ -137,7 +145,8 @@ class Instance:
     ``rows`` (K,) int64 rows of the cloud; ``com_cam_m`` / ``com_base_m`` (3,) float64
     estimated centre of mass; ``extent_m`` (3,) float64 width and depth on the support
     and height above it; ``cut_by_border``: the image border crops it; ``num_cells``
-    grid cells it covers; ``hole_fraction``: share of its outline next to missing depth.
+    grid cells it covers; ``hole_fraction``: share of its outline next to missing depth;
+    ``group_com_cam_m`` the centre of mass of it and the instances it touches.
     """
 
     id: int
@@ -148,6 +157,10 @@ class Instance:
     cut_by_border: bool
     num_cells: int
     hole_fraction: float
+    #: Centre of mass of this instance together with every instance touching it (the
+    #: same as ``com_cam_m`` when it touches none): where the centre would be if the
+    #: segmentation had split one object.
+    group_com_cam_m: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -272,7 +285,9 @@ def _find_support(
     tau = params.support_distance_m
     counts = (np.abs(dist) <= tau).sum(axis=0)
     below = (dist < -3.0 * tau).mean(axis=0)
-    eligible = (below <= params.support_max_below_fraction) & (
+    max_below = (params.support_max_below_fraction if up_cam is None
+                 else params.support_max_below_fraction_up_known)
+    eligible = (below <= max_below) & (
         counts >= params.support_min_fraction * len(sub))
     if up_cam is not None:
         cos_tilt = normals @ up_cam
@@ -478,6 +493,27 @@ def _cut_by_border(grid: _Grid, above: np.ndarray, labels: np.ndarray, border: n
     return cut
 
 
+def _touch_groups(grid: _Grid, labels: np.ndarray, num: int, link_m: float) -> np.ndarray:
+    """(num,) group of each instance: instances with neighbouring cells (8-neighbours)
+    closer than ``link_m`` in 3-D are in one group."""
+    if num == 0:
+        return np.zeros(0, dtype=np.int64)
+    pairs = []
+    for a, b in (((slice(None), slice(None, -1)), (slice(None), slice(1, None))),
+                 ((slice(None, -1), slice(None)), (slice(1, None), slice(None))),
+                 ((slice(None, -1), slice(None, -1)), (slice(1, None), slice(1, None))),
+                 ((slice(None, -1), slice(1, None)), (slice(1, None), slice(None, -1)))):
+        la, lb = labels[a], labels[b]
+        with np.errstate(invalid="ignore"):
+            close = np.linalg.norm(grid.points[b] - grid.points[a], axis=-1) <= link_m
+        sel = (la >= 0) & (lb >= 0) & (la != lb) & close
+        pairs.append(np.stack([la[sel], lb[sel]], axis=1))
+    edges = np.concatenate(pairs)
+    graph = coo_matrix((np.ones(len(edges), dtype=np.int8), (edges[:, 0], edges[:, 1])),
+                       shape=(num, num))
+    return connected_components(graph, directed=False)[1].astype(np.int64)
+
+
 def _footprint_box(
     local_xy: np.ndarray, heights: np.ndarray, labels: np.ndarray, num: int
 ) -> np.ndarray:
@@ -528,6 +564,51 @@ def _extruded_com(
         com[:, k] = np.bincount(owner, weight * cell_xy[:, k], minlength=num) / safe
     com[:, 2] = np.bincount(owner, weight * top / 2.0, minlength=num) / safe
     return com
+
+
+def smoothed_depth(depth_m: np.ndarray, valid: np.ndarray | None, radius_px: int,
+                   max_step_m: float) -> np.ndarray:
+    """(H, W) float32 depth averaged over a (2r+1)^2 window where every reading of the
+    window is valid and within ``max_step_m`` of the centre (flat or gently curved
+    surface); the raw reading elsewhere (edges, holes). Cuts the sensor's pixel noise,
+    which the seal's fit term reads as a rough surface, without blurring edges."""
+    depth = np.asarray(depth_m, dtype=np.float32)
+    if radius_px <= 0:
+        return depth
+    ok = valid if valid is not None else np.isfinite(depth) & (depth > 0)
+    z = np.where(ok, depth, 0.0).astype(np.float32)
+    size = 2 * radius_px + 1
+    total = ndimage.uniform_filter(z, size, mode="nearest")
+    count = ndimage.uniform_filter(ok.astype(np.float32), size, mode="nearest")
+    hi = ndimage.maximum_filter(np.where(ok, depth, -np.inf), size, mode="nearest")
+    lo = ndimage.minimum_filter(np.where(ok, depth, np.inf), size, mode="nearest")
+    smooth = ok & (count > 1.0 - 1e-3) & (hi - lo <= max_step_m)
+    return np.where(smooth, total / np.maximum(count, 1e-6), depth).astype(np.float32)
+
+
+#: Pixels around the instances' bounding box that the smoothing also covers (a cup's
+#: footprint, refinement and collision reach beyond the instance's own cells).
+SMOOTHING_MARGIN_PX = 24
+
+
+def _observed_surface(cloud: Cloud, labels: np.ndarray, stride: int, params: SceneParams
+                      ) -> np.ndarray:
+    """The depth the cup is judged on: ``smoothed_depth`` over the instances' bounding
+    box (plus a margin), the raw reading elsewhere."""
+    assert cloud.depth_m is not None
+    depth = np.asarray(cloud.depth_m, dtype=np.float32)
+    rows, cols = np.nonzero(labels >= 0)
+    if params.surface_smoothing_px <= 0 or len(rows) == 0:
+        return depth
+    h, w = depth.shape
+    m = SMOOTHING_MARGIN_PX
+    r0, r1 = max(0, rows.min() * stride - m), min(h, (rows.max() + 1) * stride + m)
+    c0, c1 = max(0, cols.min() * stride - m), min(w, (cols.max() + 1) * stride + m)
+    valid = cloud.valid_mask[r0:r1, c0:c1] if cloud.valid_mask is not None else None
+    out = depth.copy()
+    out[r0:r1, c0:c1] = smoothed_depth(depth[r0:r1, c0:c1], valid, params.surface_smoothing_px,
+                                       params.smoothing_max_step_m)
+    return out
 
 
 def build_scene(cloud: Cloud, params: SceneParams | None = None) -> Scene:
@@ -623,12 +704,19 @@ def build_scene(cloud: Cloud, params: SceneParams | None = None) -> Scene:
     if params.com_box_weight > 0:
         box = _footprint_box(local[on, :2], heights.reshape(-1)[on], lab_flat[on], num)
         com_local = (1 - params.com_box_weight) * com_local + params.com_box_weight * box
-    if support is not None:
-        # Height above the support -> a position: the support's foot plus the height.
-        com_up = com_local[:, 2] - support.offset  # n . p + d = height, n = up
-    else:
-        com_up = com_local[:, 2] + (floor if grid.valid.any() else 0.0)
-    com_cam = (np.column_stack([com_local[:, :2], com_up]) @ basis) if num else np.zeros((0, 3))
+    groups = _touch_groups(grid, grid_labels, num, params.cut_link_m)
+    group_local = com_local
+    if num and groups.max() + 1 < num:
+        group_com = _extruded_com(local[on], heights.reshape(-1)[on], groups[lab_flat[on]],
+                                  int(groups.max()) + 1, params.com_cell_m)
+        group_local = group_com[groups]
+    lift = -support.offset if support is not None else (floor if grid.valid.any() else 0.0)
+
+    def to_cam(c: np.ndarray) -> np.ndarray:
+        # Height above the support -> a position: n . p + d = height with n = up.
+        return np.column_stack([c[:, :2], c[:, 2] + lift]) @ basis if num else np.zeros((0, 3))
+
+    com_cam, group_cam = to_cam(com_local), to_cam(group_local)
     com_base = transform_points(cloud.T_base_cam, com_cam) if num else com_cam
     # The border band: the ROI's extent margin can keep a cut thing's last cells off the
     # very edge of the image.
@@ -680,6 +768,7 @@ def build_scene(cloud: Cloud, params: SceneParams | None = None) -> Scene:
             cut_by_border=bool(cut[k]),
             num_cells=int(cells[k]),
             hole_fraction=float(holes[k] / max(cells[k], 1)),
+            group_com_cam_m=group_cam[k].astype(np.float64),
         ))
     return Scene(
         up_cam=up.astype(np.float64),
@@ -693,5 +782,6 @@ def build_scene(cloud: Cloud, params: SceneParams | None = None) -> Scene:
         grid_stride=grid.stride,
         obstacles_cam_m=grid_pts.astype(np.float32),
         warnings=tuple(warnings),
-        surface=DepthSurface(cloud.depth_m, cloud.intrinsics, cloud.valid_mask),
+        surface=DepthSurface(_observed_surface(cloud, grid_labels, grid.stride, params),
+                             cloud.intrinsics, cloud.valid_mask),
     )

@@ -37,6 +37,7 @@ from service.scoring.suction import (
     SuctionScores,
     Surface,
     score_suction,
+    wrench_scores,
 )
 from service.types import ExcludeSphere
 
@@ -56,6 +57,7 @@ class VerifyParams:
     refine_radius_m: float = 0.015
     ring_points: int = 6
     prior_weight: float = 0.3
+    quality_floor: float = 0.01
     suction: SuctionModelParams = field(default_factory=SuctionModelParams)
 
 
@@ -152,13 +154,17 @@ def footprint_normals(
     return normals
 
 
-def contact_coms(scene: Scene, instance: np.ndarray, contacts_cam_m: np.ndarray) -> np.ndarray:
-    """(M, 3) centre of mass behind each contact: its instance's estimate, or, off every
-    instance, a point 2 cm below the contact along gravity (no lever arm to judge)."""
+def contact_coms(scene: Scene, instance: np.ndarray, contacts_cam_m: np.ndarray,
+                 *, group: bool = False) -> np.ndarray:
+    """(M, 3) centre of mass behind each contact: its instance's estimate (with
+    ``group``, that of the instance and those touching it), or, off every instance, a
+    point 2 cm below the contact along gravity (no lever arm to judge)."""
     com = np.asarray(contacts_cam_m, dtype=np.float64) - 0.02 * scene.up_cam
     on = instance >= 0
     if np.any(on) and scene.instances:
-        table = np.stack([inst.com_cam_m for inst in scene.instances])
+        table = np.stack([
+            inst.group_com_cam_m if group and inst.group_com_cam_m is not None
+            else inst.com_cam_m for inst in scene.instances])
         com[on] = table[instance[on]]
     return com
 
@@ -191,7 +197,15 @@ def score_observed(
         scene.gravity_cam, cup_radius_m, obstacles=obstacles, params=params,
         chunk=max(1, len(contacts)),
     )
-    return normals, scores
+    # The wrench is judged about the instance's centre and about that of the group of
+    # instances it touches, and the worse counts: a fragment of an object the
+    # segmentation split must not look like a whole small object.
+    grouped = wrench_scores(contacts, approaches, contact_coms(scene, instance, contacts,
+                                                               group=True),
+                            scene.gravity_cam, cup_radius_m, params)
+    wrench = np.minimum(scores.wrench, grouped)
+    quality = scores.seal * wrench * (1.0 - scores.collision)
+    return normals, SuctionScores(scores.seal, wrench, scores.collision, quality)
 
 
 def _tangent_offsets(normals: np.ndarray, towards: np.ndarray, radius_m: float,
@@ -345,7 +359,9 @@ def verify_candidates(
     assert len(best) == num
     quality = sc.quality[best]
     w = params.prior_weight
-    scores = quality ** (1.0 - w) * prior ** w
+    # A floor under the quality keeps the prior's order where nothing verifies (a real
+    # frame full of holes, where every ring has a gap): the score stays near zero.
+    scores = np.maximum(quality, params.quality_floor) ** (1.0 - w) * prior ** w
     return VerifiedCandidates(
         positions_cam_m=pts[idx][best],
         normals_cam=normals[best],
