@@ -21,7 +21,7 @@ from service.geometry.camera import pixel_rays, project
 from service.geometry.preprocess import Cloud
 from service.geometry.transform import transform_directions, transform_points
 from service.scene import Scene
-from service.scoring.suction import DepthSurface, SuctionModelParams, SurfaceIndex
+from service.scoring.suction import DepthSurface, SuctionModelParams
 from service.scoring.verify import score_observed
 
 #: A position farther than this from the reading at its pixel is not on the surface.
@@ -162,10 +162,10 @@ def score_points(
     idx = np.flatnonzero(valid)
     if len(idx):
         assert cloud.depth_m is not None and cloud.intrinsics is not None
-        # The surface verification scores on: the scene's own, when it carries one.
-        surface = getattr(scene, "surface", None) or DepthSurface(
-            cloud.depth_m, cloud.intrinsics, cloud.valid_mask)
-        obstacles = SurfaceIndex(scene.obstacles_cam_m)
+        # The surface and obstacles verification scores on: the scene's own.
+        surface = scene.surface or DepthSurface(cloud.depth_m, cloud.intrinsics,
+                                                cloud.valid_mask)
+        obstacles = scene.obstacles
         instance[idx] = scene.instance_at_pixels(pixels[idx])
         T_cam_base = np.linalg.inv(cloud.T_base_cam)
         given = np.full((len(idx), 3), np.nan)
