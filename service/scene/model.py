@@ -208,16 +208,23 @@ class Scene:
         h, w = self.grid_labels.shape
         ok = np.all(np.isfinite(uv), axis=1)
         g = np.where(ok[:, None], uv, 0.0) / self.grid_stride
-        best = np.full(len(uv), -1, dtype=np.int64)
-        best_d = np.full(len(uv), np.inf)
-        for cu in (np.floor(g[:, 0]), np.ceil(g[:, 0])):
-            for cv in (np.floor(g[:, 1]), np.ceil(g[:, 1])):
-                col = np.clip(cu, 0, w - 1).astype(np.int64)
-                row = np.clip(cv, 0, h - 1).astype(np.int64)
-                lab = self.grid_labels[row, col]
-                d = (cu - g[:, 0]) ** 2 + (cv - g[:, 1]) ** 2
-                take = ok & (lab >= 0) & (d < best_d)
-                best[take], best_d[take] = lab[take], d[take]
+        col = np.clip(np.rint(g[:, 0]), 0, w - 1).astype(np.int64)
+        row = np.clip(np.rint(g[:, 1]), 0, h - 1).astype(np.int64)
+        best = np.where(ok, self.grid_labels[row, col], -1)
+        # Only where the nearest cell has none: the other cells around the pixel.
+        miss = np.flatnonzero(ok & (best < 0))
+        if len(miss):
+            gm = g[miss]
+            sub = np.full(len(miss), -1, dtype=np.int64)
+            sub_d = np.full(len(miss), np.inf)
+            for cu in (np.floor(gm[:, 0]), np.ceil(gm[:, 0])):
+                for cv in (np.floor(gm[:, 1]), np.ceil(gm[:, 1])):
+                    lab = self.grid_labels[np.clip(cv, 0, h - 1).astype(np.int64),
+                                           np.clip(cu, 0, w - 1).astype(np.int64)]
+                    d = (cu - gm[:, 0]) ** 2 + (cv - gm[:, 1]) ** 2
+                    take = (lab >= 0) & (d < sub_d)
+                    sub[take], sub_d[take] = lab[take], d[take]
+            best[miss] = sub
         return best
 
 
@@ -569,8 +576,8 @@ def _extruded_com(
 def smoothed_depth(depth_m: np.ndarray, valid: np.ndarray | None, radius_px: int,
                    max_step_m: float) -> np.ndarray:
     """(H, W) float32 depth averaged over a (2r+1)^2 window where every reading of the
-    window is valid and within ``max_step_m`` of the centre (flat or gently curved
-    surface); the raw reading elsewhere (edges, holes). Cuts the sensor's pixel noise,
+    window is valid and their standard deviation is within half ``max_step_m`` (a flat
+    or gently curved surface); the raw reading elsewhere (edges, holes). Cuts the sensor's pixel noise,
     which the seal's fit term reads as a rough surface, without blurring edges."""
     depth = np.asarray(depth_m, dtype=np.float32)
     if radius_px <= 0:
@@ -578,12 +585,17 @@ def smoothed_depth(depth_m: np.ndarray, valid: np.ndarray | None, radius_px: int
     ok = valid if valid is not None else np.isfinite(depth) & (depth > 0)
     z = np.where(ok, depth, 0.0).astype(np.float32)
     size = 2 * radius_px + 1
-    total = ndimage.uniform_filter(z, size, mode="nearest")
+    # Window mean and variance from running sums, about a reference depth so that the
+    # float32 sums keep sub-millimetre precision.
+    ref = float(np.median(depth[ok])) if ok.any() else 0.0
+    zc = np.where(ok, depth - ref, 0.0).astype(np.float32)
     count = ndimage.uniform_filter(ok.astype(np.float32), size, mode="nearest")
-    hi = ndimage.maximum_filter(np.where(ok, depth, -np.inf), size, mode="nearest")
-    lo = ndimage.minimum_filter(np.where(ok, depth, np.inf), size, mode="nearest")
-    smooth = ok & (count > 1.0 - 1e-3) & (hi - lo <= max_step_m)
-    return np.where(smooth, total / np.maximum(count, 1e-6), depth).astype(np.float32)
+    mean = ndimage.uniform_filter(zc, size, mode="nearest")
+    var = ndimage.uniform_filter(zc * zc, size, mode="nearest") - mean * mean
+    # A window holding an edge varies by far more than the step allows.
+    smooth = ok & (count > 1.0 - 1e-3) & (var <= (max_step_m / 2) ** 2)
+    mean = mean + ref
+    return np.where(smooth, mean, depth).astype(np.float32)
 
 
 #: Pixels around the instances' bounding box that the smoothing also covers (a cup's

@@ -48,12 +48,12 @@ WARN_OFF_OBJECTS = "no candidate lies on an object the scene model found"
 class VerifyParams:
     """Knobs of candidate verification; metres."""
 
-    num_verified: int = 16
+    num_verified: int = 12
     #: At most this many of the verified candidates on one instance.
     per_instance_cap: int = 4
     #: Also verified: on each of this many instances (largest first), the candidate
     #: nearest the instance's centre of mass across gravity, whatever its prior.
-    centre_proposals: int = 8
+    centre_proposals: int = 6
     refine_radius_m: float = 0.015
     ring_points: int = 6
     prior_weight: float = 0.3
