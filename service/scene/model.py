@@ -577,13 +577,13 @@ def smoothed_depth(depth_m: np.ndarray, valid: np.ndarray | None, radius_px: int
                    max_step_m: float) -> np.ndarray:
     """(H, W) float32 depth averaged over a (2r+1)^2 window where every reading of the
     window is valid and their standard deviation is within half ``max_step_m`` (a flat
-    or gently curved surface); the raw reading elsewhere (edges, holes). Cuts the sensor's pixel noise,
-    which the seal's fit term reads as a rough surface, without blurring edges."""
+    or gently curved surface); the raw reading elsewhere (edges, holes). Cuts the
+    sensor's pixel noise, which the seal's fit term reads as a rough surface, without
+    blurring edges."""
     depth = np.asarray(depth_m, dtype=np.float32)
     if radius_px <= 0:
         return depth
     ok = valid if valid is not None else np.isfinite(depth) & (depth > 0)
-    z = np.where(ok, depth, 0.0).astype(np.float32)
     size = 2 * radius_px + 1
     # Window mean and variance from running sums, about a reference depth so that the
     # float32 sums keep sub-millimetre precision.
