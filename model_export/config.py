@@ -179,6 +179,10 @@ class DataConfig(_Strict):
     #: Further shard roots made with the same settings (preprocessing, points, label
     #: threshold); every split reads the scenes of ``root`` then of each of these.
     extra_roots: list[str] = Field(default_factory=list)
+    #: Share of the training stream the extra roots' train scenes make (listed again as
+    #: often as needed, e.g. a few hundred recorded robot frames beside thousands of
+    #: synthetic scenes); None: each scene once.
+    extra_fraction: float | None = Field(default=None, gt=0.0, lt=1.0)
     train_split: str = "train"
     val_split: str = "val"
     #: Procedural scenes (kind = procedural).

@@ -36,18 +36,32 @@ def best_point_mask(quality: Tensor) -> Tensor:
     return (quality >= best - BEST_QUALITY_TOLERANCE) & (best > 0)
 
 
-def classification_loss(logits: Tensor, labels: Tensor, positive_weight: float) -> Tensor:
-    """Cross-entropy (eq. 6.4) over every point; logits (B, N, 2), labels (B, N) bool."""
+def classification_loss(logits: Tensor, labels: Tensor, positive_weight: float,
+                        point_weight: Tensor | None = None) -> Tensor:
+    """Cross-entropy (eq. 6.4) over every point; logits (B, N, 2), labels (B, N) bool.
+    ``point_weight`` (B, N) scales each point's term (0 = no label) in the weighted mean
+    cross-entropy already takes over the class weights; None is all ones."""
     weight = torch.tensor([1.0, positive_weight], dtype=logits.dtype, device=logits.device)
-    return functional.cross_entropy(logits.reshape(-1, 2), labels.reshape(-1).long(), weight=weight)
+    targets = labels.reshape(-1).long()
+    if point_weight is None:
+        return functional.cross_entropy(logits.reshape(-1, 2), targets, weight=weight)
+    per_point = functional.cross_entropy(logits.reshape(-1, 2), targets, reduction="none")
+    w = weight[targets] * point_weight.reshape(-1).to(logits.dtype)
+    return (per_point * w).sum() / w.sum().clamp_min(1e-6)
 
 
-def quality_loss(logits: Tensor, quality: Tensor) -> Tensor:
+def quality_loss(logits: Tensor, quality: Tensor, point_weight: Tensor | None = None) -> Tensor:
     """Binary cross-entropy of the positive probability against the label quality as a
     soft target; logits (B, N, 2), quality (B, N) in [0, 1]. Every point's graded
-    quality, not only which side of the threshold it falls, reaches the classifier."""
+    quality, not only which side of the threshold it falls, reaches the classifier.
+    ``point_weight`` (B, N): a weighted mean (0 = no label); None is the plain mean."""
     margin = logits[..., 1] - logits[..., 0]
-    return functional.binary_cross_entropy_with_logits(margin, quality.clamp(0.0, 1.0))
+    if point_weight is None:
+        return functional.binary_cross_entropy_with_logits(margin, quality.clamp(0.0, 1.0))
+    per_point = functional.binary_cross_entropy_with_logits(margin, quality.clamp(0.0, 1.0),
+                                                            reduction="none")
+    w = point_weight.to(margin.dtype)
+    return (per_point * w).sum() / w.sum().clamp_min(1e-6)
 
 
 def masked_min_sq_distance(queries: Tensor, points: Tensor, mask: Tensor) -> Tensor:
@@ -100,10 +114,14 @@ def sampling_loss(selection: Tensor) -> Tensor:
     return ((column - 0.5).abs() - 0.5).abs().mean()
 
 
-def soft_label_ce(logits: Tensor, targets: Tensor) -> Tensor:
-    """Binary cross-entropy of 2-class logits (..., 2) against soft targets (...) in [0, 1]."""
+def soft_label_ce(logits: Tensor, targets: Tensor, weight: Tensor | None = None) -> Tensor:
+    """Binary cross-entropy of 2-class logits (..., 2) against soft targets (...) in [0, 1];
+    with ``weight`` (...) a weighted mean (0 = no label)."""
     log_p = torch.log_softmax(logits, dim=-1)
-    return -(targets * log_p[..., 1] + (1.0 - targets) * log_p[..., 0]).mean()
+    per_item = -(targets * log_p[..., 1] + (1.0 - targets) * log_p[..., 0])
+    if weight is None:
+        return per_item.mean()
+    return (per_item * weight).sum() / weight.sum().clamp_min(1e-6)
 
 
 def sample_to_label_mse(sample_xyz: Tensor, xyz: Tensor, positives: Tensor,
@@ -174,7 +192,8 @@ def com_offset_loss(predicted: Tensor, target_m: Tensor, mask: Tensor) -> Tensor
 
 def total_loss(outputs: TrainOutputs, quality: Tensor, labels: Tensor, cfg: TrainConfig,
                candidate_labels: Tensor | None = None, com_offset: Tensor | None = None,
-               com_mask: Tensor | None = None) -> tuple[Tensor, dict[str, float]]:
+               com_mask: Tensor | None = None, point_weight: Tensor | None = None
+               ) -> tuple[Tensor, dict[str, float]]:
     """Weighted sum of every term that applies to this run.
 
     Args:
@@ -185,6 +204,9 @@ def total_loss(outputs: TrainOutputs, quality: Tensor, labels: Tensor, cfg: Trai
         candidate_labels: (B, C) bool labels of the single-point candidates, or None.
         com_offset, com_mask: (B, N, 3) metres and (B, N) bool, each point's offset to its
             object's centre of mass and where it is known (``SceneBatch``), or None.
+        point_weight: (B, N) weight of each point's label (``SceneBatch.weight``; 0 = no
+            label, as on the untried points of a recorded frame) in the per-point terms
+            (cross-entropy, quality, the sampled points' cross-entropy), or None.
 
     Returns:
         the loss and a dict of each term's value for logging.
@@ -192,10 +214,11 @@ def total_loss(outputs: TrainOutputs, quality: Tensor, labels: Tensor, cfg: Trai
     w: LossConfig = cfg.loss
     xyz = outputs.xyz
     terms: dict[str, Tensor] = {}
-    terms["ce"] = classification_loss(outputs.logits, labels, w.positive_class_weight)
+    terms["ce"] = classification_loss(outputs.logits, labels, w.positive_class_weight,
+                                      point_weight)
     loss = terms["ce"]
     if w.quality_weight > 0:
-        terms["quality"] = quality_loss(outputs.logits, quality)
+        terms["quality"] = quality_loss(outputs.logits, quality, point_weight)
         loss = loss + w.quality_weight * terms["quality"]
     if w.top_m_weight > 0:
         terms["top_m"] = top_m_loss(outputs.logits, xyz, best_point_mask(quality), w.top_m,
@@ -205,7 +228,14 @@ def total_loss(outputs: TrainOutputs, quality: Tensor, labels: Tensor, cfg: Trai
         assert outputs.sample_logits is not None and outputs.sample_xyz is not None
         sample_labels = apply_sampling(labels.to(xyz.dtype).unsqueeze(-1), outputs.sample_weights,
                                        outputs.sample_index)[..., 0]
-        terms["sample_ce"] = soft_label_ce(outputs.sample_logits, sample_labels)
+        sample_weight = None
+        if point_weight is not None:
+            # Which samples carry a label is bookkeeping, not something to learn.
+            with torch.no_grad():
+                sample_weight = apply_sampling(point_weight.to(xyz.dtype).unsqueeze(-1),
+                                               outputs.sample_weights,
+                                               outputs.sample_index)[..., 0]
+        terms["sample_ce"] = soft_label_ce(outputs.sample_logits, sample_labels, sample_weight)
         terms["sample_mse"] = sample_to_label_mse(outputs.sample_xyz, xyz, labels,
                                                   w.distance_scale_m)
         loss = loss + w.sample_ce_weight * terms["sample_ce"]

@@ -305,7 +305,8 @@ def train(cfg: TrainConfig, resume: str | Path | None = None,
         outputs = model(batch.points, batch.normals, noise, batch.candidates,
                         context=batch_context(batch, cfg))
         loss, terms = total_loss(outputs, batch.quality, batch.labels, cfg,
-                                 batch.candidate_labels, batch.com_offset, batch.com_mask)
+                                 batch.candidate_labels, batch.com_offset, batch.com_mask,
+                                 batch.weight)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(module.parameters(), cfg.optim.grad_clip_norm)

@@ -39,6 +39,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="end this session after this many minutes (checkpointed)")
     parser.add_argument("--output-dir", default=None, help="override the config's output_dir")
     parser.add_argument("--data", default=None, help="override the config's data.root")
+    parser.add_argument("--feedback-data", action="append", default=[], metavar="DIR",
+                        help="a set written by `suction-grasp feedback export`, read beside "
+                        "the config's data (appended to data.extra_roots; repeatable)")
     parser.add_argument("--set", dest="overrides", action="append", type=_override, default=[],
                         metavar="KEY=VALUE", help="override a config value (dotted key)")
 
@@ -51,6 +54,9 @@ def run(args: argparse.Namespace) -> int:
         overrides["output_dir"] = args.output_dir
     if args.data:
         overrides["data.root"] = args.data
+    if args.feedback_data:
+        base = load_config(args.config, overrides)
+        overrides["data.extra_roots"] = [*base.data.extra_roots, *args.feedback_data]
     cfg = load_config(args.config, overrides)
     result = train(cfg, resume=args.resume, stop_at_step=args.stop_at_step,
                    max_minutes=args.max_minutes)

@@ -71,6 +71,9 @@ class SceneBatch(NamedTuple):
     #: Object-context features of each point (B, N, 8) (``service.scene.context``), the
     #: offset channels rotated with the points; None unless every scene records them.
     context: Tensor | None = None
+    #: Weight of each point's label in the per-point losses (B, N) float32, 0 = no label
+    #: (points of a recorded frame nobody tried); None when every label counts.
+    weight: Tensor | None = None
 
 
 def rotation_z(angle_rad: float) -> np.ndarray:
@@ -123,6 +126,12 @@ def scene_context(scene: SceneLike) -> np.ndarray | None:
     return None if context is None else np.asarray(context, dtype=np.float32)
 
 
+def scene_label_weight(scene: SceneLike) -> np.ndarray | None:
+    """The scene's per-point label weights (N,) float32, or None (all labels count)."""
+    weight = getattr(scene, "label_weight", None)
+    return None if weight is None else np.asarray(weight, dtype=np.float32)
+
+
 def collate(scenes: Sequence[SceneLike], threshold: float, rng: np.random.Generator | None = None,
             data: DataConfig | None = None, num_candidates: int = 0) -> SceneBatch:
     """Stack scenes into a ``SceneBatch``; with ``rng`` and ``data``, augment (rotation
@@ -132,6 +141,7 @@ def collate(scenes: Sequence[SceneLike], threshold: float, rng: np.random.Genera
     points, normals, quality, labels, cands = [], [], [], [], []
     offsets, offset_masks, any_com = [], [], False
     contexts: list[np.ndarray | None] = []
+    weights = [scene_label_weight(scene) for scene in scenes]
     for scene in scenes:
         p = np.asarray(scene.points_base_m, dtype=np.float32)
         n = np.asarray(scene.normals_base, dtype=np.float32)
@@ -175,9 +185,14 @@ def collate(scenes: Sequence[SceneLike], threshold: float, rng: np.random.Genera
     context = None
     if contexts and all(c is not None for c in contexts):
         context = torch.from_numpy(np.stack(contexts).astype(np.float32, copy=False))
+    weight = None
+    if any(w is not None for w in weights):
+        weight = torch.from_numpy(np.stack([
+            np.ones(len(q), np.float32) if w is None else w
+            for w, q in zip(weights, quality, strict=True)]))
     return SceneBatch(torch.from_numpy(np.stack(points)), torch.from_numpy(np.stack(normals)),
                       torch.from_numpy(np.stack(quality)), labels_t, candidates, candidate_labels,
-                      com_offset, com_mask, context)
+                      com_offset, com_mask, context, weight)
 
 
 def batch_context(batch: SceneBatch, cfg: TrainConfig) -> Tensor | None:
@@ -356,6 +371,7 @@ class SlimScene:
     scene_id: str
     com_base_m: np.ndarray | None = None
     context: np.ndarray | None = None
+    label_weight: np.ndarray | None = None
 
 
 class CachedPoints:
@@ -380,7 +396,8 @@ class CachedPoints:
         slim = SlimScene(np.asarray(scene.points_base_m), np.asarray(scene.normals_base),
                          np.asarray(scene.quality), np.asarray(scene.collision),
                          np.asarray(scene.instance_ids), scene.scene_id,
-                         centres_of_mass(scene), scene_context(scene))
+                         centres_of_mass(scene), scene_context(scene),
+                         scene_label_weight(scene))
         if len(self._cache) < self.capacity:
             self._cache[i] = slim
         return slim
@@ -392,11 +409,18 @@ SHARED_CARD_KEYS = ("num_points", "positive_threshold", "cup_radius_m", "preproc
 
 class ConcatScenes:
     """Several sources read as one, in order; the card is the first's, and the sources
-    must agree on ``SHARED_CARD_KEYS`` (a model is trained for one preprocessing)."""
+    must agree on ``SHARED_CARD_KEYS`` (a model is trained for one preprocessing).
+    ``repeats[k]`` (default 1) lists source k that many times, so a small source can
+    make a given share of the batch stream."""
 
-    def __init__(self, sources: Sequence[SceneSource]) -> None:
+    def __init__(self, sources: Sequence[SceneSource],
+                 repeats: Sequence[int] | None = None) -> None:
         if not sources:
             raise ValueError("no scene source")
+        if repeats is not None:
+            if len(repeats) != len(sources) or any(r < 1 for r in repeats):
+                raise ValueError("repeats needs one count >= 1 per source")
+            sources = [s for s, r in zip(sources, repeats, strict=True) for _ in range(r)]
         first = sources[0].card
         for other in sources[1:]:
             for key in SHARED_CARD_KEYS:
@@ -417,6 +441,16 @@ class ConcatScenes:
         return self.sources[k][i - int(self._offsets[k])]
 
 
+def extra_repeats(sizes: Sequence[int], fraction: float) -> list[int]:
+    """How often to list each source so that the extra sources (all but the first)
+    make about ``fraction`` of the stream: [1, r, r, ...] (at least 1 each)."""
+    main, extra = sizes[0], sum(sizes[1:])
+    if extra == 0 or main == 0 or fraction <= 0:
+        return [1] * len(sizes)
+    wanted = fraction / max(1.0 - fraction, 1e-9) * main
+    return [1] + [max(1, round(wanted / extra))] * (len(sizes) - 1)
+
+
 #: Seed offsets keeping procedural train, validation and test scenes disjoint.
 PROCEDURAL_SPLIT_SEEDS = {"train": 0, "val": 1, "test": 2}
 
@@ -433,7 +467,11 @@ def open_source(cfg: TrainConfig, split: str, root: str | None = None) -> SceneS
 
     roots = [root] if root else [data.root, *data.extra_roots]
     sources = [ShardDataset(r, split) for r in roots]
-    source: SceneSource = sources[0] if len(sources) == 1 else ConcatScenes(sources)
+    repeats = None
+    if not root and split == data.train_split and data.extra_fraction is not None:
+        repeats = extra_repeats([len(s) for s in sources], data.extra_fraction)
+    source: SceneSource = (sources[0] if len(sources) == 1
+                           else ConcatScenes(sources, repeats))
     n = int(source.card.get("num_points", cfg.backbone.num_points))
     if n != cfg.backbone.num_points:
         raise ValueError(f"the dataset has {n} points per scene, the network expects "

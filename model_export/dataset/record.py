@@ -25,6 +25,10 @@ POINT_FIELDS: dict[str, tuple[np.dtype, tuple[int, ...]]] = {
 #: context of each input point (``service.scene.context.object_context``).
 OPTIONAL_POINT_FIELDS: dict[str, tuple[np.dtype, tuple[int, ...]]] = {
     "context": (np.dtype(np.float32), (8,)),
+    # How much each point's label counts in the loss (0 = unknown, left out); absent =
+    # every point counts fully. Scenes made from reported pick outcomes label only the
+    # points near the tried grasps (``model_export.dataset.feedback``).
+    "label_weight": (np.dtype(np.float32), ()),
 }
 #: Per-scene array fields other than the per-point ones.
 IMAGE_FIELDS: dict[str, tuple[np.dtype, tuple[int, ...] | None]] = {
@@ -57,6 +61,8 @@ class SceneRecord:
         meta: the scene's generation details (kind, support, sensor, camera...).
         context: (N, 8) float32 object-context features of each point
             (``service.scene.context``), or None in datasets made without them.
+        label_weight: (N,) float32 weight of each point's label in the loss (0 = no
+            label), or None: every label counts (synthetic scenes are labelled everywhere).
     """
 
     depth_mm: np.ndarray
@@ -75,6 +81,7 @@ class SceneRecord:
     scene_id: str
     meta: dict = field(default_factory=dict)
     context: np.ndarray | None = None
+    label_weight: np.ndarray | None = None
 
     @property
     def num_points(self) -> int:

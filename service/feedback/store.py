@@ -246,6 +246,19 @@ class FeedbackStore:
                 .order_by(tables.feedback.c.rank)).mappings().all()
         return dict(answer), [_row(r) for r in rows]
 
+    def tried_request_ids(self, since: datetime | None = None) -> list[str]:
+        """Request ids of the answers that kept a frame and have at least one reported
+        try (answered at or after ``since``), oldest first: what a fine-tuning set is
+        made of."""
+        a, f = tables.answers.c, tables.feedback.c
+        query = (select(a.request_id).where(a.frame_file.is_not(None))
+                 .where(select(f.id).where(f.request_id == a.request_id).exists())
+                 .order_by(a.recorded_at, a.request_id))
+        if since is not None:
+            query = query.where(a.recorded_at >= since)
+        with self._connection(write=False) as connection:
+            return [row[0] for row in connection.execute(query)]
+
     # ----------------------------------------------------------------- feedback
 
     def _summary(self, connection: Connection, request_id: str) -> AnswerSummary:
