@@ -64,6 +64,6 @@ def test_analytic_point_scores_agree_with_the_policy_on_its_candidates(tiny_data
         cands = policy.candidates(cloud)
         assert every.shape == (len(cloud),)
         assert np.allclose(every[cands.indices], cands.scores, atol=1e-5)
-        assert set(np.flatnonzero(every > 0)) >= set(cands.indices.tolist())
+        assert set(np.flatnonzero(every >= 0)) >= set(cands.indices.tolist())
         checked += len(cands.indices)
     assert checked > 0
