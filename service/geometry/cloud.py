@@ -19,6 +19,10 @@ _CENTRE_RANK_LEVELS = 1023
 
 def depth_range_mask(depth_m: np.ndarray, near_m: float, far_m: float) -> np.ndarray:
     """(H, W) bool: depth is a reading and ``near_m <= depth <= far_m`` (metres)."""
+    # Bounds beyond the image's dtype (any finite float is a valid request) are clipped
+    # to it, so the comparison never overflows a float32 image.
+    top = float(np.finfo(depth_m.dtype).max) if depth_m.dtype.kind == "f" else np.inf
+    near_m, far_m = min(float(near_m), top), min(float(far_m), top)
     with np.errstate(invalid="ignore"):
         return np.isfinite(depth_m) & (depth_m > 0) & (depth_m >= near_m) & (depth_m <= far_m)
 

@@ -163,3 +163,13 @@ def test_support_removal_keeps_a_view_of_one_flat_face_whole() -> None:
     whole = preprocess(DEPTH, INTR, T_SCENE, PARAMS, workspace=box_top)
     assert len(cloud) == len(whole) > 0
     assert cloud.support_normal_cam is None
+
+
+def test_a_depth_range_beyond_float32_is_clipped_not_an_overflow() -> None:
+    from service.geometry.cloud import depth_range_mask
+
+    depth = np.array([[0.5, 2.0], [np.nan, 0.0]], dtype=np.float32)
+    mask = depth_range_mask(depth, 50.0, 3.976e165)
+    assert not mask.any()
+    np.testing.assert_array_equal(depth_range_mask(depth, 0.1, 1e300),
+                                  [[True, True], [False, False]])
