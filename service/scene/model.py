@@ -237,6 +237,21 @@ class _Grid:
     stride: int
 
 
+def _cells_of(pixels_uv: np.ndarray, stride: int, shape: tuple[int, int]
+              ) -> tuple[np.ndarray, np.ndarray]:
+    """(rows, cols) of the grid cell nearest each pixel (M, 2)."""
+    uv = np.asarray(pixels_uv, dtype=np.float64).reshape(-1, 2)
+    col = np.clip(np.rint(uv[:, 0] / stride), 0, shape[1] - 1).astype(np.int64)
+    row = np.clip(np.rint(uv[:, 1] / stride), 0, shape[0] - 1).astype(np.int64)
+    return row, col
+
+
+def _distance(p: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """Euclidean distance along the last axis (NaN where either point is missing)."""
+    d = p - q
+    return np.sqrt(np.einsum("...i,...i->...", d, d))
+
+
 def grid_stride(width: int, params: SceneParams) -> int:
     return max(1, int(round(params.stride_px_at_640 * width / 640.0)))
 
@@ -413,7 +428,7 @@ def _components(grid: _Grid, roi: np.ndarray, params: SceneParams, focal: float)
     link = np.maximum(params.link_min_m, params.link_spacings * z * grid.stride / focal)
     sin_tol = math.sin(math.radians(params.concave_tolerance_deg))
     with np.errstate(invalid="ignore"):
-        view = -grid.points / np.linalg.norm(grid.points, axis=-1, keepdims=True)
+        view = -grid.points / _distance(grid.points, 0.0)[..., None]
         slant = np.abs(np.einsum("hwi,hwi->hw", np.nan_to_num(view), grid.normals))
     rows, cols = [], []
     for a, b in (((slice(None), slice(None, -1)), (slice(None), slice(1, None))),
@@ -421,7 +436,7 @@ def _components(grid: _Grid, roi: np.ndarray, params: SceneParams, focal: float)
         both = roi[a] & roi[b]
         d = grid.points[b] - grid.points[a]
         with np.errstate(invalid="ignore"):
-            dist = np.linalg.norm(d, axis=-1)
+            dist = np.sqrt(np.einsum("...i,...i->...", d, d))
             near = both & (dist <= np.minimum(link[a], link[b]))
             unit = d / np.where(dist > 0, dist, 1.0)[..., None]
             # Concave crease: (n_b - n_a) . (p_b - p_a) < 0 (METHOD: convexity criterion).
@@ -449,7 +464,7 @@ def _components(grid: _Grid, roi: np.ndarray, params: SceneParams, focal: float)
                 m = (slice(None), slice(j, j - k)) if axis else (slice(j, j - k), slice(None))
                 gap &= hole[m]
             with np.errstate(invalid="ignore"):
-                dist = np.linalg.norm(grid.points[b] - grid.points[a], axis=-1)
+                dist = _distance(grid.points[b], grid.points[a])
                 bridge = roi[a] & roi[b] & gap & (dist <= k * np.minimum(link[a], link[b]))
             rows.append(ids[a][bridge])
             cols.append(ids[b][bridge])
@@ -484,7 +499,7 @@ def _cut_by_border(grid: _Grid, above: np.ndarray, labels: np.ndarray, border: n
     for a, b in (((slice(None), slice(None, -1)), (slice(None), slice(1, None))),
                  ((slice(None, -1), slice(None)), (slice(1, None), slice(None)))):
         with np.errstate(invalid="ignore"):
-            close = np.linalg.norm(grid.points[b] - grid.points[a], axis=-1) <= params.cut_link_m
+            close = _distance(grid.points[b], grid.points[a]) <= params.cut_link_m
         sel = above[a] & above[b] & close
         rows.append(ids[a][sel])
         cols.append(ids[b][sel])
@@ -512,7 +527,7 @@ def _touch_groups(grid: _Grid, labels: np.ndarray, num: int, link_m: float) -> n
                  ((slice(None, -1), slice(1, None)), (slice(1, None), slice(None, -1)))):
         la, lb = labels[a], labels[b]
         with np.errstate(invalid="ignore"):
-            close = np.linalg.norm(grid.points[b] - grid.points[a], axis=-1) <= link_m
+            close = _distance(grid.points[b], grid.points[a]) <= link_m
         sel = (la >= 0) & (lb >= 0) & (la != lb) & close
         pairs.append(np.stack([la[sel], lb[sel]], axis=1))
     edges = np.concatenate(pairs)
@@ -750,8 +765,9 @@ def build_scene(cloud: Cloud, params: SceneParams | None = None) -> Scene:
     walls = walls if support is not None and WARN_NOTHING_ON_SUPPORT not in warnings else []
     if support is not None:
         row_height = (pts @ support.normal + support.offset).astype(np.float32)
-        row_roi = extent.contains(pts @ basis[:2].T) if extent is not None else np.ones(
-            len(pts), bool)
+        # Over the support's extent: read off the grid cell of each row's pixel (the
+        # extent's margin is centimetres, a cell a few millimetres).
+        row_roi = over[_cells_of(cloud.pixels_uv, grid.stride, over.shape)]
         row_roi &= row_height <= params.max_height_m
         if WARN_NOTHING_ON_SUPPORT not in warnings:
             row_roi &= row_height > params.min_height_m
