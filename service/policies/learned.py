@@ -197,13 +197,24 @@ class LearnedPolicy:
             order = sample_network_input(sub, self.num_points)
         return pool[order]
 
-    def _input_normals_cam(self, cloud: Cloud, rows: np.ndarray) -> np.ndarray:
-        """(len(rows), 3) float32 camera-frame normals at ``rows`` of ``cloud``."""
+    def _input_normals_cam(self, cloud: Cloud, rows: np.ndarray, scene: Scene) -> np.ndarray:
+        """(len(rows), 3) float32 camera-frame normals at ``rows`` of ``cloud``.
+
+        Fitted over the points the training preprocessing kept: with its support
+        removal left to the scene (``FastPath.scene_support``), the points higher than
+        ``support_removal_m`` above the scene's support, as training fitted its normals
+        after removing the support (and a smaller tree is cheaper to build)."""
         if not self.lazy_normals:
             return cloud.normals_cam[rows]
         unique_rows, inverse = np.unique(rows, return_inverse=True)
         params = self.training_preprocess
-        normals, _ = plane_fit_normals(cloud.points_cam_m, cloud.points_cam_m[unique_rows],
+        surface = cloud.points_cam_m
+        removal = params.support_removal_m if self.fast_path.scene_support else 0.0
+        if removal > 0 and scene.support is not None:
+            kept = ~(scene.height_m <= removal)  # NaN heights (no support) stay
+            if kept.any():
+                surface = cloud.points_cam_m[kept]
+        normals, _ = plane_fit_normals(surface, cloud.points_cam_m[unique_rows],
                                        params.normal_radius_m, params.normal_max_nn)
         return normals[inverse.reshape(-1)]
 
@@ -231,7 +242,7 @@ class LearnedPolicy:
         timings["sample"] = (time.perf_counter() - start) * 1e3
 
         start = time.perf_counter()
-        normals_cam = self._input_normals_cam(cloud, input_rows)
+        normals_cam = self._input_normals_cam(cloud, input_rows, scene)
         timings["normals"] = timings.get("normals", 0.0) + (time.perf_counter() - start) * 1e3
 
         start = time.perf_counter()
