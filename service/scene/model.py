@@ -237,15 +237,6 @@ class _Grid:
     stride: int
 
 
-def _cells_of(pixels_uv: np.ndarray, stride: int, shape: tuple[int, int]
-              ) -> tuple[np.ndarray, np.ndarray]:
-    """(rows, cols) of the grid cell nearest each pixel (M, 2)."""
-    uv = np.asarray(pixels_uv, dtype=np.float64).reshape(-1, 2)
-    col = np.clip(np.rint(uv[:, 0] / stride), 0, shape[1] - 1).astype(np.int64)
-    row = np.clip(np.rint(uv[:, 1] / stride), 0, shape[0] - 1).astype(np.int64)
-    return row, col
-
-
 def _distance(p: np.ndarray, q: np.ndarray) -> np.ndarray:
     """Euclidean distance along the last axis (NaN where either point is missing)."""
     d = p - q
@@ -765,10 +756,9 @@ def build_scene(cloud: Cloud, params: SceneParams | None = None) -> Scene:
     walls = walls if support is not None and WARN_NOTHING_ON_SUPPORT not in warnings else []
     if support is not None:
         row_height = (pts @ support.normal + support.offset).astype(np.float32)
-        # Over the support's extent: read off the grid cell of each row's pixel (the
-        # extent's margin is centimetres, a cell a few millimetres).
-        row_roi = over[_cells_of(cloud.pixels_uv, grid.stride, over.shape)]
-        row_roi &= row_height <= params.max_height_m
+        row_roi = row_height <= params.max_height_m
+        idx = np.flatnonzero(row_roi)
+        row_roi[idx] = extent.contains(pts[idx] @ basis[:2].T)
         if WARN_NOTHING_ON_SUPPORT not in warnings:
             row_roi &= row_height > params.min_height_m
         for normal, offset in walls:
