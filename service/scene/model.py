@@ -419,7 +419,7 @@ def _components(grid: _Grid, roi: np.ndarray, params: SceneParams, focal: float)
     link = np.maximum(params.link_min_m, params.link_spacings * z * grid.stride / focal)
     sin_tol = math.sin(math.radians(params.concave_tolerance_deg))
     with np.errstate(invalid="ignore"):
-        view = -grid.points / _distance(grid.points, 0.0)[..., None]
+        view = -grid.points / _distance(grid.points, np.zeros(3))[..., None]
         slant = np.abs(np.einsum("hwi,hwi->hw", np.nan_to_num(view), grid.normals))
     rows, cols = [], []
     for a, b in (((slice(None), slice(None, -1)), (slice(None), slice(1, None))),
@@ -757,8 +757,9 @@ def build_scene(cloud: Cloud, params: SceneParams | None = None) -> Scene:
     if support is not None:
         row_height = (pts @ support.normal + support.offset).astype(np.float32)
         row_roi = row_height <= params.max_height_m
-        idx = np.flatnonzero(row_roi)
-        row_roi[idx] = extent.contains(pts[idx] @ basis[:2].T)
+        if extent is not None:
+            idx = np.flatnonzero(row_roi)
+            row_roi[idx] = extent.contains(pts[idx] @ basis[:2].T)
         if WARN_NOTHING_ON_SUPPORT not in warnings:
             row_roi &= row_height > params.min_height_m
         for normal, offset in walls:
