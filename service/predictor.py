@@ -61,6 +61,13 @@ def low_confidence_warning(best: float) -> str:
             "consider re-imaging the scene or asking for help before trying it")
 
 
+def _workspace(params: PredictParams) -> tuple[np.ndarray, np.ndarray] | None:
+    """The request's workspace box (min, max), base frame, or None."""
+    if params.workspace_min_base_m is None or params.workspace_max_base_m is None:
+        return None
+    return (params.workspace_min_base_m, params.workspace_max_base_m)
+
+
 def _ms(start: float) -> float:
     return (time.perf_counter() - start) * 1e3
 
@@ -91,6 +98,16 @@ class Predictor:
         self.scene_params = scene_params or SceneParams()
         self.verify_params = verify_params or VerifyParams()
 
+    @staticmethod
+    def _cloud(policy: Policy, depth_m: np.ndarray, intrinsics: CameraIntrinsics,
+               T: np.ndarray, params: PredictParams, timings: dict[str, float]) -> Cloud:
+        """The request's cloud, prepared as ``policy`` needs it."""
+        return preprocess(
+            depth_m, intrinsics, T, policy.preprocess_params,
+            mask=params.mask, workspace=_workspace(params), depth_range=params.depth_range_m,
+            timings=timings,
+        )
+
     def predict(
         self,
         depth_m: np.ndarray,
@@ -119,14 +136,7 @@ class Predictor:
             )
         T = validate_rigid(T_base_cam)
         timings: dict[str, float] = {}
-        workspace = None
-        if params.workspace_min_base_m is not None and params.workspace_max_base_m is not None:
-            workspace = (params.workspace_min_base_m, params.workspace_max_base_m)
-        cloud = preprocess(
-            depth_m, intrinsics, T, policy.preprocess_params,
-            mask=params.mask, workspace=workspace, depth_range=params.depth_range_m,
-            timings=timings,
-        )
+        cloud = self._cloud(policy, depth_m, intrinsics, T, params, timings)
         warnings: list[str] = []
         total_pixels = intrinsics.width * intrinsics.height
         if cloud.num_valid_pixels == 0:
@@ -204,14 +214,7 @@ class Predictor:
         policy = self.policies[self.default_policy]
         T = validate_rigid(T_base_cam)
         timings: dict[str, float] = {}
-        workspace = None
-        if params.workspace_min_base_m is not None and params.workspace_max_base_m is not None:
-            workspace = (params.workspace_min_base_m, params.workspace_max_base_m)
-        cloud = preprocess(
-            depth_m, intrinsics, T, policy.preprocess_params,
-            mask=params.mask, workspace=workspace, depth_range=params.depth_range_m,
-            timings=timings,
-        )
+        cloud = self._cloud(policy, depth_m, intrinsics, T, params, timings)
         warnings: list[str] = []
         if cloud.num_valid_pixels == 0:
             warnings.append(WARN_NO_DEPTH)
@@ -233,7 +236,7 @@ class Predictor:
                            or DEFAULT_CUP_RADIUS_M)
         start = time.perf_counter()
         scores = score_points(cloud, scene, queries, cup_radius, self.verify_params.suction,
-                              mask=params.mask, workspace=workspace)
+                              mask=params.mask, workspace=_workspace(params))
         timings["verify"] = _ms(start)
         learned = None
         if point_scorer is not None:
