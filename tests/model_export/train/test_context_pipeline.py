@@ -179,7 +179,8 @@ def test_learned_policy_feeds_the_context_and_serves_end_to_end(context_bundle):
     got = policy.candidates(cloud, scene=scene)
     # What the policy gave the graph: the same rows with their context.
     rows = policy._input_rows(cloud, scene)
-    normals = policy._input_normals_cam(cloud, rows) @ T_base_cam[:3, :3].T.astype(np.float32)
+    normals = (policy._input_normals_cam(cloud, rows, scene)
+               @ T_base_cam[:3, :3].T.astype(np.float32))
     context = object_context(cloud.points_cam_m, rows, scene, T_base_cam[:3, :3])
     assert context[:, 7].mean() > 0.9  # the input is drawn from the object instances
     want = policy.bundle.session.run(cloud.points_base_m[rows], normals, context)
