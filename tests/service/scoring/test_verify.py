@@ -1,0 +1,74 @@
+"""Verification and refinement of candidates on the observed surface; the fallback
+order spread across instances."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from service.geometry.camera import CameraIntrinsics
+from service.geometry.preprocess import preprocess
+from service.geometry.synthetic import Box, Scene, look_at, render_depth
+from service.policies.analytic import ANALYTIC_PREPROCESS
+from service.pose.ranking import spread_order
+from service.scene import build_scene
+from service.scoring.verify import verify_candidates
+from service.types import ExcludeSphere
+
+INTR = CameraIntrinsics(fx=600.0, fy=600.0, cx=319.5, cy=239.5, width=640, height=480)
+T_BASE_CAM = look_at(np.array([0.0, -0.05, 0.6]), np.zeros(3))
+#: Small enough that its whole top face is within the wrench's reach of its centre.
+BOX = Box(center_m=(0.0, 0.0, 0.02), size_m=(0.06, 0.06, 0.04))
+TOP_Z = 0.04
+
+
+def _cloud_and_scene():
+    depth = render_depth(Scene(boxes=(BOX,)), INTR, T_BASE_CAM)
+    cloud = preprocess(depth, INTR, T_BASE_CAM, ANALYTIC_PREPROCESS)
+    return cloud, build_scene(cloud)
+
+
+def test_a_candidate_at_the_edge_of_a_face_is_moved_onto_it() -> None:
+    cloud, scene = _cloud_and_scene()
+    top = np.abs(cloud.points_base_m[:, 2] - TOP_Z) < 0.002
+    # The top-face point nearest the +x edge: the cup hangs over it there.
+    edge_row = np.flatnonzero(top)[np.argmax(cloud.points_base_m[top, 0])]
+    out = verify_candidates(cloud, scene, np.array([edge_row]), np.array([0.9]), None, 0.01)
+    assert len(out) == 1
+    moved = np.linalg.norm(out.positions_cam_m[0] - cloud.points_cam_m[edge_row])
+    assert 0.005 < moved <= 0.0225
+    refined_base = (T_BASE_CAM[:3, :3] @ out.positions_cam_m[0]) + T_BASE_CAM[:3, 3]
+    assert refined_base[0] < cloud.points_base_m[edge_row, 0] - 0.004  # away from the edge
+    assert out.seal[0] > 0.5 and out.quality[0] > 0.5
+
+
+def test_candidates_off_every_object_are_dropped() -> None:
+    cloud, scene = _cloud_and_scene()
+    table = np.flatnonzero(np.abs(cloud.points_base_m[:, 2]) < 0.002)[:5]
+    top = np.flatnonzero(np.abs(cloud.points_base_m[:, 2] - TOP_Z) < 0.002)[:5]
+    out = verify_candidates(cloud, scene, np.r_[table, top], np.full(10, 0.5), None, 0.01)
+    assert len(out) > 0
+    assert set(out.source_rows.tolist()) <= set(top.tolist())
+    assert np.all(out.instance >= 0)
+
+
+def test_refinement_never_enters_an_excluded_region() -> None:
+    cloud, scene = _cloud_and_scene()
+    top = np.flatnonzero(np.abs(cloud.points_base_m[:, 2] - TOP_Z) < 0.002)
+    far = top[np.linalg.norm(cloud.points_base_m[top, :2], axis=1) > 0.02]
+    sphere = ExcludeSphere(center_base_m=np.array([0.0, 0.0, TOP_Z]), radius_m=0.015)
+    out = verify_candidates(cloud, scene, far[:20], np.full(min(20, len(far)), 0.5), None,
+                            0.01, exclude=(sphere,))
+    positions = out.positions_cam_m @ T_BASE_CAM[:3, :3].T + T_BASE_CAM[:3, 3]
+    assert len(out) > 0
+    assert np.all(np.linalg.norm(positions - sphere.center_base_m, axis=1) > sphere.radius_m)
+
+
+def test_the_fallback_order_alternates_between_instances() -> None:
+    scores = np.array([0.9, 0.85, 0.8, 0.7, 0.3])
+    groups = np.array([0, 0, 0, 1, 2])
+    order = spread_order(scores, np.arange(5), groups, decay=0.7)
+    # 0.9 (A); A's next is 0.85 * 0.7 = 0.595 < 0.7 (B); then A's 0.595; then ...
+    assert order.tolist()[:3] == [0, 3, 1]
+    assert sorted(order.tolist()) == [0, 1, 2, 3, 4]
+    np.testing.assert_array_equal(spread_order(scores, np.arange(5), groups, decay=1.0),
+                                  np.arange(5))
