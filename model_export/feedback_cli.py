@@ -17,7 +17,7 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
-from datetime import UTC, datetime
+from datetime import datetime
 from pathlib import Path
 from typing import Any
 
@@ -30,21 +30,13 @@ EXIT_FAILED = 1
 EXIT_USAGE = 2
 
 
-def _when(text: str) -> datetime:
-    try:
-        value = datetime.fromisoformat(text)
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(f"not an ISO 8601 time: {text!r}") from exc
-    return value.replace(tzinfo=UTC) if value.tzinfo is None else value.astimezone(UTC)
-
-
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from service.feedback.cli import add_database_options
+    from service.feedback.cli import add_database_options, iso_time
 
     parser.add_argument("--out", type=Path, required=True,
                         help="dataset folder to write (must be empty or absent)")
     add_database_options(parser)
-    parser.add_argument("--since", type=_when, help="ISO 8601; answers recorded at or after")
+    parser.add_argument("--since", type=iso_time, help="ISO 8601; answers recorded at or after")
     parser.add_argument("--model", type=Path, default=None,
                         help="model bundle whose manifest gives the preprocessing "
                         "(default: the bundled model)")

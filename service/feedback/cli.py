@@ -26,7 +26,8 @@ EXIT_USAGE = 2
 COMMAND_GROUP = "suction_grasp.feedback_commands"
 
 
-def _when(text: str) -> datetime:
+def iso_time(text: str) -> datetime:
+    """argparse type: an ISO 8601 time, UTC when it names no offset."""
     try:
         value = datetime.fromisoformat(text)
     except ValueError as exc:
@@ -154,8 +155,8 @@ def register(subparsers: Any) -> argparse.ArgumentParser:
                                 description="Success rates of the reported tries, from the "
                                 "service's database.")
     add_database_options(stats)
-    stats.add_argument("--since", type=_when, help="ISO 8601; tries at or after")
-    stats.add_argument("--until", type=_when, help="ISO 8601; tries before")
+    stats.add_argument("--since", type=iso_time, help="ISO 8601; tries at or after")
+    stats.add_argument("--until", type=iso_time, help="ISO 8601; tries before")
     stats.add_argument("--model", help="model name")
     stats.add_argument("--version", help="model version")
     stats.add_argument("--policy", choices=["learned", "analytic"])
