@@ -26,6 +26,7 @@ from service.geometry.transform import (
     transform_points,
     validate_rigid,
 )
+from service.inference.session import limit_blas_threads
 from service.policies import Policy, RequestAwarePolicy
 from service.pose.grasp_pose import DEFAULT_STANDOFF_M, grasp_quaternions, pregrasp_position
 from service.pose.ranking import rank_grasps
@@ -92,6 +93,7 @@ class Predictor:
     ) -> None:
         if default_policy not in policies:
             raise ValueError(f"default policy {default_policy!r} is not among {sorted(policies)}")
+        limit_blas_threads()
         self.policies = dict(policies)
         self.default_policy = default_policy
         self.standoff_m = standoff_m

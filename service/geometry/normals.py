@@ -71,7 +71,10 @@ def plane_fit_normals(
     query = np.asarray(query_m, dtype=np.float64).reshape(-1, 3)
     if query.shape[0] == 0:
         return np.zeros((0, 3), np.float32), np.zeros(0, np.int64)
-    tree = tree if tree is not None else cKDTree(points_m)
+    # An unbalanced tree without compacted nodes builds in about half the time and
+    # answers the same queries: this tree serves one batch of queries.
+    tree = tree if tree is not None else cKDTree(points_m, balanced_tree=False,
+                                                 compact_nodes=False)
     k = min(max_nn, tree.n)
     dist, idx = tree.query(query, k=k, distance_upper_bound=radius_m,
                             workers=-1 if len(query) >= 2048 else 1)
@@ -83,7 +86,7 @@ def plane_fit_normals(
     weights = valid[..., None].astype(np.float64)
     centroid = (neigh * weights).sum(axis=1) / np.maximum(counts, 1)[:, None]
     centred = (neigh - centroid[:, None]) * weights
-    cov = np.einsum("mki,mkj->mij", centred, centred)
+    cov = centred.transpose(0, 2, 1) @ centred
     _, vecs = np.linalg.eigh(cov)
     normals = vecs[:, :, 0]
     few = counts < MIN_PLANE_FIT_NEIGHBORS

@@ -15,6 +15,7 @@ from typing import NamedTuple
 
 import numpy as np
 import onnxruntime as ort
+from threadpoolctl import threadpool_limits
 
 logger = logging.getLogger(__name__)
 
@@ -36,6 +37,23 @@ _ORT_TO_NUMPY = {
     "tensor(bool)": "bool",
     "tensor(uint8)": "uint8",
 }
+
+
+_blas_limited = False
+
+
+def limit_blas_threads() -> None:
+    """Run numpy's BLAS on one thread in this process (once; later calls are no-ops).
+
+    The products a request makes are small (a few thousand rows by a few columns):
+    BLAS worker threads save nothing on them, and they spin after each product on the
+    cores onnxruntime's intra-op threads and the other requests need (on 2 cores this
+    doubled the CPU time of a request).
+    """
+    global _blas_limited
+    if not _blas_limited:
+        threadpool_limits(limits=1, user_api="blas")
+        _blas_limited = True
 
 
 class TensorSignature(NamedTuple):

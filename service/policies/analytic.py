@@ -159,7 +159,7 @@ class AnalyticPolicy:
                                                 cloud.valid_mask)
         normals, scores = score_observed(
             surface, scene.obstacles, scene, contacts,
-            scene.instance_labels[picks], cup_radius_m, p.suction,
+            scene.instance_labels[picks], cup_radius_m, p.suction, collision="positive",
         )
         good = scores.quality >= p.min_quality
         timings["inference"] = (time.perf_counter() - start) * 1e3

@@ -31,7 +31,6 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from functools import cached_property
 
 import numpy as np
 from scipy import ndimage
@@ -43,7 +42,7 @@ from service.geometry.camera import pixel_rays
 from service.geometry.plane import Plane, fit_plane_lstsq
 from service.geometry.preprocess import Cloud
 from service.geometry.transform import transform_points
-from service.scoring.suction import DepthSurface, SurfaceIndex
+from service.scoring.suction import DepthSurface
 
 WARN_UP_FROM_PLANE = (
     "camera_to_base not given: answering in the camera frame, with gravity taken "
@@ -65,9 +64,14 @@ WARN_NOTHING_ON_SUPPORT = (
 _CAMERA_UP = np.array([0.0, -1.0, 0.0])
 #: Support inliers the extent's convex hull is computed from at most.
 HULL_SUBSAMPLE = 1500
+#: Points tested against the hull's faces per block (bounds the (block, faces) matrix).
+CONTAINS_BLOCK = 65536
 #: Grazing-angle cap of the link reach: up to 1 / 0.25 = 4 times the straight-on reach.
 MIN_SLANT_COS = 0.25
 _BASE_UP = np.array([0.0, 0.0, 1.0])
+#: Half-width in grid cells of the obstacle windows a collision query gathers before it
+#: strides: a cup body about 5 cm across, 25 cm from the camera, at the default grid.
+OBSTACLE_WINDOW_SAMPLES = 32
 
 
 @dataclass(frozen=True)
@@ -172,8 +176,8 @@ class Scene:
     along up) or None; ``height_m`` (N,) float32 height above the support (NaN without
     one); ``roi`` (N,) bool; ``instance_labels`` (N,) int64 (-1: not on an object);
     ``instances``; ``grid_labels`` (h, w) int64 instance of each grid cell (-1 none) with
-    ``grid_stride`` its pixel spacing; ``obstacles_cam_m`` (M, 3) float32 every grid
-    point, for collision checks; ``warnings``.
+    ``grid_stride`` its pixel spacing; ``obstacles`` every grid reading (raw, not
+    smoothed) queried through the grid, for collision checks; ``warnings``.
     """
 
     up_cam: np.ndarray
@@ -185,16 +189,11 @@ class Scene:
     instances: tuple[Instance, ...]
     grid_labels: np.ndarray
     grid_stride: int
-    obstacles_cam_m: np.ndarray
+    obstacles: DepthSurface | None
     warnings: tuple[str, ...]
     #: The observed surface (full-resolution depth) the cup is judged on; None only in
     #: the probe ``build_scene`` makes for its own lookups.
     surface: DepthSurface | None = None
-
-    @cached_property
-    def obstacles(self) -> SurfaceIndex:
-        """``obstacles_cam_m`` behind a KD-tree, built once for every consumer."""
-        return SurfaceIndex(self.obstacles_cam_m)
 
     @property
     def gravity_cam(self) -> np.ndarray:
@@ -294,7 +293,7 @@ def _find_support(
     # Toward the camera at the origin: n . 0 + d > 0.
     sign = np.where(offsets < 0, -1.0, 1.0)
     normals, offsets = normals * sign[:, None], offsets * sign
-    dist = np.einsum("ij,kj->ik", sub, normals) + offsets
+    dist = sub @ normals.T + offsets
     tau = params.support_distance_m
     counts = (np.abs(dist) <= tau).sum(axis=0)
     below = (dist < -3.0 * tau).mean(axis=0)
@@ -353,10 +352,13 @@ class _Extent:
         if self.equations is None:
             return inside
         p = np.asarray(points_2d, dtype=np.float32)
-        for a, b, c in self.equations.astype(np.float32):
-            # One half-plane at a time over the points still inside: no (N, F) matrix.
-            idx = np.flatnonzero(inside)
-            inside[idx] = p[idx, 0] * a + p[idx, 1] * b + c <= -self.margin_m
+        normals = np.ascontiguousarray(self.equations[:, :2].T, dtype=np.float32)
+        offsets = self.equations[:, 2].astype(np.float32)
+        # The farthest-out half-plane of each point, a block of rows at a time (the
+        # hull has a few tens of faces).
+        for start in range(0, len(p), CONTAINS_BLOCK):
+            block = p[start:start + CONTAINS_BLOCK] @ normals + offsets
+            inside[start:start + CONTAINS_BLOCK] = block.max(axis=1) <= -self.margin_m
         return inside
 
 
@@ -768,7 +770,7 @@ def build_scene(cloud: Cloud, params: SceneParams | None = None) -> Scene:
         row_height = np.full(len(pts), np.nan, dtype=np.float32)
         row_roi = np.ones(len(pts), dtype=bool)
     probe = Scene(up, source, support, row_height, row_roi, np.zeros(0, np.int64), (),
-                  grid_labels, grid.stride, np.zeros((0, 3), np.float32), ())
+                  grid_labels, grid.stride, None, ())
     row_labels = probe.instance_at_pixels(cloud.pixels_uv) if len(pts) else np.zeros(0, np.int64)
     row_labels = np.where(row_roi, row_labels, -1)
     rows_sorted = np.argsort(row_labels, kind="stable")
@@ -799,7 +801,8 @@ def build_scene(cloud: Cloud, params: SceneParams | None = None) -> Scene:
         instances=tuple(instances),
         grid_labels=grid_labels,
         grid_stride=grid.stride,
-        obstacles_cam_m=grid_pts.astype(np.float32),
+        obstacles=DepthSurface(cloud.depth_m, cloud.intrinsics, cloud.valid_mask,
+                               stride=grid.stride, window_samples=OBSTACLE_WINDOW_SAMPLES),
         warnings=tuple(warnings),
         surface=DepthSurface(_observed_surface(cloud, grid_labels, grid.stride, params),
                              cloud.intrinsics, cloud.valid_mask),

@@ -140,6 +140,11 @@ class DepthSurface:
     A 3-D ball around a visible point projects inside a pixel window of half-size
     radius * f / (z - radius), so the ball query gathers that window (strided when
     large) instead of building a KD-tree over every reading. Camera frame, metres.
+
+    With ``stride`` s > 1 the surface is every s-th reading along rows and columns (a
+    grid such as the scene model's): the same queries over far fewer samples.
+    ``window_samples`` bounds the gathered window's half-width in samples; wider
+    windows are strided.
     """
 
     def __init__(
@@ -147,16 +152,23 @@ class DepthSurface:
         depth_m: np.ndarray,
         intrinsics: CameraIntrinsics,
         valid_mask: np.ndarray | None = None,
+        *,
+        stride: int = 1,
+        window_samples: int = DEPTH_WINDOW_SAMPLES,
     ) -> None:
-        depth = np.asarray(depth_m, dtype=np.float32)
+        depth = np.asarray(depth_m, dtype=np.float32)[::stride, ::stride]
         if valid_mask is None:
             with np.errstate(invalid="ignore"):
                 valid_mask = np.isfinite(depth) & (depth > 0)
+        else:
+            valid_mask = np.asarray(valid_mask)[::stride, ::stride]
         self.depth_m = np.where(valid_mask, depth, np.nan).astype(np.float32)
         self.intrinsics = intrinsics
-        self.rays = pixel_rays(intrinsics)
-        self._focal = min(intrinsics.fx, intrinsics.fy)
-        n = DEPTH_WINDOW_SAMPLES
+        self.stride = int(stride)
+        self.window_samples = int(window_samples)
+        self.rays = pixel_rays(intrinsics)[::stride, ::stride]
+        self._focal = min(intrinsics.fx, intrinsics.fy) / stride
+        n = self.window_samples
         dv, du = np.mgrid[-n : n + 1, -n : n + 1]
         disc = du * du + dv * dv <= (n + 1) ** 2
         self._offsets = np.stack([du[disc], dv[disc]], axis=1)  # (P, 2)
@@ -169,7 +181,7 @@ class DepthSurface:
 
     def _strides(self, centres: np.ndarray, radius_m: float) -> np.ndarray:
         half = self._half_windows(centres, radius_m)
-        return np.maximum(1, np.ceil(half / DEPTH_WINDOW_SAMPLES)).astype(np.int64)
+        return np.maximum(1, np.ceil(half / self.window_samples)).astype(np.int64)
 
     def neighbourhoods(
         self, centres_m: np.ndarray, radius_m: float
@@ -177,13 +189,13 @@ class DepthSurface:
         centres = np.asarray(centres_m, dtype=np.float64).reshape(-1, 3)
         if len(centres) == 0:
             return np.zeros(0, np.int64), np.zeros((0, 3), np.float32)
-        uv = np.rint(project(centres, self.intrinsics))
+        uv = np.rint(project(centres, self.intrinsics) / self.stride)
         ok = np.all(np.isfinite(uv), axis=1)
         # A centre behind the camera gets a window far off the image: no neighbours.
         uv = np.where(ok[:, None], uv, -(10**6)).astype(np.int32)
         stride = self._strides(centres, radius_m)
         # Only the offsets some centre needs: the window shrinks with the query radius.
-        half = int(min(DEPTH_WINDOW_SAMPLES, np.max(np.ceil(
+        half = int(min(self.window_samples, np.max(np.ceil(
             self._half_windows(centres, radius_m) / stride))))
         offsets = self._offsets[np.max(np.abs(self._offsets), axis=1) <= half]
         offsets = offsets[np.sum(offsets.astype(np.int64) ** 2, axis=1) <= (half + 1) ** 2]

@@ -36,7 +36,9 @@ from service.scoring.suction import (
     SuctionModelParams,
     SuctionScores,
     Surface,
-    score_suction,
+    collision_mask,
+    seal_scores,
+    suction_frames,
     wrench_scores,
 )
 from service.types import ExcludeSphere
@@ -171,18 +173,25 @@ def contact_coms(scene: Scene, instance: np.ndarray, contacts_cam_m: np.ndarray,
 
 def score_observed(
     surface: DepthSurface,
-    obstacles: Surface,
+    obstacles: Surface | None,
     scene: Scene,
     contacts_cam_m: np.ndarray,
     instance: np.ndarray,
     cup_radius_m: float,
     params: SuctionModelParams,
     approaches_cam: np.ndarray | None = None,
+    *,
+    collision: str = "all",
 ) -> tuple[np.ndarray, SuctionScores]:
     """(footprint normals (M, 3), scores) of contacts on the observed depth, each about
     the centre of mass of its instance, gravity against the scene's up. The cup travels
     along minus the footprint normal, or along ``approaches_cam`` (M, 3) unit where a
-    row of it is finite (a caller's own approach)."""
+    row of it is finite (a caller's own approach).
+
+    ``collision`` says where the cup body is checked against ``obstacles``: "all";
+    "positive", only where seal * wrench > 0 (elsewhere the quality is 0 whatever the
+    cup hits, and the collision is reported as 0); "none", nowhere (the caller checks
+    the contacts it keeps with ``collision_mask``)."""
     contacts = np.asarray(contacts_cam_m, dtype=np.float64).reshape(-1, 3)
     gathered = GatheredSurface(
         surface, contacts, seal_query_radius(surface, contacts, cup_radius_m, params))
@@ -192,20 +201,67 @@ def score_observed(
         given = np.asarray(approaches_cam, dtype=np.float64).reshape(-1, 3)
         use = np.all(np.isfinite(given), axis=1)
         approaches = np.where(use[:, None], given, approaches)
-    scores = score_suction(
-        gathered, contacts, approaches, contact_coms(scene, instance, contacts),
-        scene.gravity_cam, cup_radius_m, obstacles=obstacles, params=params,
-        chunk=max(1, len(contacts)),
-    )
+    frames = suction_frames(approaches)
+    seal = seal_scores(gathered, contacts, approaches, cup_radius_m, params, frames=frames)
     # The wrench is judged about the instance's centre and about that of the group of
     # instances it touches, and the worse counts: a fragment of an object the
     # segmentation split must not look like a whole small object.
-    grouped = wrench_scores(contacts, approaches, contact_coms(scene, instance, contacts,
-                                                               group=True),
-                            scene.gravity_cam, cup_radius_m, params)
-    wrench = np.minimum(scores.wrench, grouped)
-    quality = scores.seal * wrench * (1.0 - scores.collision)
-    return normals, SuctionScores(scores.seal, wrench, scores.collision, quality)
+    wrench = np.minimum(
+        wrench_scores(contacts, approaches, contact_coms(scene, instance, contacts),
+                      scene.gravity_cam, cup_radius_m, params, frames=frames),
+        wrench_scores(contacts, approaches, contact_coms(scene, instance, contacts, group=True),
+                      scene.gravity_cam, cup_radius_m, params, frames=frames))
+    hits = np.zeros(len(contacts))
+    if collision != "none" and obstacles is not None and len(contacts):
+        check = np.ones(len(contacts), bool) if collision == "all" else seal * wrench > 0
+        if np.any(check):
+            hits[check] = collision_mask(obstacles, contacts[check], approaches[check],
+                                         cup_radius_m, params, frames=frames[check])
+    quality = seal * wrench * (1.0 - hits)
+    return normals, SuctionScores(seal, wrench, hits, quality)
+
+
+def _best_tries(obstacles: Surface | None, contacts: np.ndarray, normals: np.ndarray,
+                owner: np.ndarray, free_quality: np.ndarray, cup_radius_m: float,
+                params: SuctionModelParams) -> tuple[np.ndarray, np.ndarray]:
+    """Per candidate, the try of highest quality = ``free_quality`` (seal * wrench) *
+    (1 - collision), the earliest on ties, and the collisions checked.
+
+    ``owner`` (T,) is the candidate of each try, ascending, its first try the candidate
+    itself; ``contacts`` / ``normals`` (T, 3). Tries are checked for collision best first,
+    a round at a time, until each candidate has one that scores and does not collide:
+    the choice checking every try would make, with a few collision queries instead of
+    one per try. Returns (best try (K,), collision (T,): 1 where checked and hit)."""
+    num = int(owner.max()) + 1 if len(owner) else 0
+    hits = np.zeros(len(owner))
+    order = np.lexsort((np.arange(len(owner)), -free_quality, owner))
+    start = np.searchsorted(owner[order], np.arange(num))
+    end = np.searchsorted(owner[order], np.arange(num), side="right")
+    # Where no try scores or every scoring one collides, all qualities are 0 and the
+    # earliest try (the candidate itself) is the best.
+    best = np.searchsorted(owner, np.arange(num))
+    if obstacles is None:
+        scores = free_quality[order[start]] > 0
+        best[scores] = order[start[scores]]
+        return best, hits
+    found = np.zeros(num, dtype=bool)
+    pos = start.copy()
+    live = np.flatnonzero(free_quality[order[pos]] > 0)
+    while len(live):
+        tries = order[pos[live]]
+        hit = collision_mask(obstacles, contacts[tries], -normals[tries], cup_radius_m, params)
+        hits[tries] = hit
+        best[live[~hit]], found[live[~hit]] = tries[~hit], True
+        pos[live] += 1
+        # A colliding candidate goes on to its next try while that still scores.
+        live = live[hit & (pos[live] < end[live])]
+        live = live[free_quality[order[pos[live]]] > 0]
+    # The earliest try stands in where nothing was found: report its collision too.
+    rest = best[~found]
+    if len(rest):
+        hits[rest] = collision_mask(obstacles, contacts[rest], -normals[rest], cup_radius_m,
+                                    params)
+    return best, hits
 
 
 def _tangent_offsets(normals: np.ndarray, towards: np.ndarray, radius_m: float,
@@ -350,14 +406,14 @@ def verify_candidates(
         ok &= ~excluded_mask(transform_points(cloud.T_base_cam, pts), exclude)
         ok[::tries] = True  # the candidates themselves are outside already
     idx = np.flatnonzero(ok)
-    normals, sc = score_observed(surface, scene.obstacles, scene, pts[idx], instance[owner[idx]],
-                                 cup_radius_m, params.suction)
-    # Best try per candidate: highest quality, the earliest (the candidate itself) on ties.
-    order = np.lexsort((idx, -sc.quality, owner[idx]))
-    first = np.r_[True, owner[idx][order][1:] != owner[idx][order][:-1]]
-    best = order[first]
+    normals, sc = score_observed(surface, None, scene, pts[idx], instance[owner[idx]],
+                                 cup_radius_m, params.suction, collision="none")
+    # Best try per candidate: highest quality, the earliest (the candidate itself) on
+    # ties; the collision is checked only on the tries that could be it.
+    best, hits = _best_tries(scene.obstacles, pts[idx], normals, owner[idx], sc.quality,
+                             cup_radius_m, params.suction)
     assert len(best) == num
-    quality = sc.quality[best]
+    quality = sc.quality[best] * (1.0 - hits[best])
     w = params.prior_weight
     # A floor under the quality keeps the prior's order where nothing verifies (a real
     # frame full of holes, where every ring has a gap): the score stays near zero.
@@ -371,7 +427,7 @@ def verify_candidates(
         seal=sc.seal[best],
         wrench=sc.wrench[best],
         quality=quality,
-        collision=sc.collision[best] > 0.5,
+        collision=hits[best] > 0.5,
         instance=instance,
         source_rows=rows,
         warnings=tuple(warnings),
