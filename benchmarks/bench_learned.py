@@ -60,7 +60,17 @@ from service.types import PredictParams  # noqa: E402
 
 DEFAULT_MODEL_DIR = REPO_ROOT / "service" / "models" / "default"
 WIDTH, HEIGHT = 640, 480
-INTRINSICS = CameraIntrinsics(fx=615.0, fy=615.0, cx=319.5, cy=239.5, width=WIDTH, height=HEIGHT)
+
+
+def camera(width: int, height: int) -> CameraIntrinsics:
+    """A RealSense-like camera at ``width`` x ``height``: 615 px focal length at 640
+    columns, scaled with the width; principal point at the centre."""
+    f = 615.0 * width / 640.0
+    return CameraIntrinsics(fx=f, fy=f, cx=(width - 1) / 2, cy=(height - 1) / 2,
+                            width=width, height=height)
+
+
+INTRINSICS = camera(WIDTH, HEIGHT)
 #: Camera positions (base frame, metres), all looking at the table centre.
 EYES_M = ((0.05, -0.35, 0.60), (0.30, 0.10, 0.70), (-0.20, -0.25, 0.55), (0.0, 0.0, 0.80))
 DEPTH_NOISE_M = 0.001
@@ -85,7 +95,8 @@ def scenes() -> list[Scene]:
     return [box_and_cylinder_scene(), clutter]
 
 
-def frames(count: int, rng: np.random.Generator) -> list[tuple[bytes, np.ndarray]]:
+def frames(count: int, rng: np.random.Generator,
+           intrinsics: CameraIntrinsics = INTRINSICS) -> list[tuple[bytes, np.ndarray]]:
     """``count`` (PNG bytes of uint16 millimetres, T_base_cam) frames."""
     from PIL import Image
 
@@ -93,7 +104,7 @@ def frames(count: int, rng: np.random.Generator) -> list[tuple[bytes, np.ndarray
     all_scenes = scenes()
     for index in range(count):
         T_base_cam = look_at(np.array(EYES_M[index % len(EYES_M)]), np.zeros(3))
-        depth_m = render_depth(all_scenes[index % len(all_scenes)], INTRINSICS, T_base_cam)
+        depth_m = render_depth(all_scenes[index % len(all_scenes)], intrinsics, T_base_cam)
         depth_m = depth_m + rng.normal(0.0, DEPTH_NOISE_M, depth_m.shape)
         depth_m[rng.random(depth_m.shape) < DROPOUT_FRACTION] = 0.0
         depth_mm = np.nan_to_num(depth_m * 1000.0, nan=0.0).clip(0, 65535).astype(np.uint16)
@@ -108,20 +119,21 @@ def percentile(values: Sequence[float], q: float) -> float:
 
 
 def time_predictor(predictor: Predictor, policy: str, data: list[tuple[bytes, np.ndarray]],
-                   repeats: int) -> dict[str, list[float]]:
+                   repeats: int, intrinsics: CameraIntrinsics = INTRINSICS
+                   ) -> dict[str, list[float]]:
     """Per-stage milliseconds of decode + predict over every frame, ``repeats`` times."""
     stages: dict[str, list[float]] = {}
     params = PredictParams(policy=policy)
     for png, T_base_cam in data:  # warm-up: caches of pixel rays, first-run allocations
         predictor.predict(decode_png_depth(png, max_pixels=MAX_IMAGE_PIXELS) * 1e-3,
-                          INTRINSICS, T_base_cam, params)
+                          intrinsics, T_base_cam, params)
     for _ in range(repeats):
         for png, T_base_cam in data:
             cpu_start = time.process_time()
             start = time.perf_counter()
             depth_m = decode_png_depth(png, max_pixels=MAX_IMAGE_PIXELS).astype(np.float32) * 1e-3
             decode_ms = (time.perf_counter() - start) * 1e3
-            prediction = predictor.predict(depth_m, INTRINSICS, T_base_cam, params)
+            prediction = predictor.predict(depth_m, intrinsics, T_base_cam, params)
             timings = dict(prediction.timings_ms)
             timings["decode"] = decode_ms
             timings["total"] = timings["total"] + decode_ms
@@ -150,7 +162,8 @@ def print_stages(title: str, columns: dict[str, dict[str, list[float]]]) -> None
 
 
 def time_server(model_dir: Path, data: list[tuple[bytes, np.ndarray]], repeats: int,
-                policy: str | None) -> tuple[list[float], list[float]]:
+                policy: str | None, intrinsics: CameraIntrinsics = INTRINSICS
+                ) -> tuple[list[float], list[float]]:
     """Wall milliseconds of ``POST /v1/predict`` through the app, in-process, and the
     route's own ``timings_ms["total"]`` of each answer (handler entry to response built:
     without the body's JSON parsing and the in-process transport)."""
@@ -167,8 +180,9 @@ def time_server(model_dir: Path, data: list[tuple[bytes, np.ndarray]], repeats: 
     for png, T_base_cam in data:
         body = {
             "depth": {"encoding": "png", "data": base64.b64encode(png).decode(), "scale": 0.001},
-            "intrinsics": {"fx": INTRINSICS.fx, "fy": INTRINSICS.fy, "cx": INTRINSICS.cx,
-                           "cy": INTRINSICS.cy, "width": WIDTH, "height": HEIGHT},
+            "intrinsics": {"fx": intrinsics.fx, "fy": intrinsics.fy, "cx": intrinsics.cx,
+                           "cy": intrinsics.cy, "width": intrinsics.width,
+                           "height": intrinsics.height},
             "camera_to_base": T_base_cam.tolist(),
             "top_k": 10,
         }
@@ -231,7 +245,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--points", default="512,1024,2048,4096",
                         help="input sizes for points-versus-time ('' to skip)")
-    parser.add_argument("--threads", type=int, default=2, help="onnxruntime intra-op threads")
+    parser.add_argument("--threads", type=int, default=2,
+                        help="onnxruntime intra-op threads of the stage timings (the "
+                        "server run uses the server's own, 2)")
+    parser.add_argument("--size", default=f"{WIDTH}x{HEIGHT}",
+                        help="image size WxH (the focal length scales with the width)")
     parser.add_argument("--no-server", action="store_true", help="skip the in-process server run")
     parser.add_argument("--plain", action="store_true",
                         help="also time the learned policy without its fast path (Open3D "
@@ -247,9 +265,11 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
 
     rng = np.random.default_rng(SEED)
-    data = frames(args.frames, rng)
+    width, height = (int(v) for v in args.size.lower().split("x"))
+    intrinsics = camera(width, height)
+    data = frames(args.frames, rng, intrinsics)
     report: dict[str, object] = {"frames": args.frames, "repeats": args.repeats,
-                                 "image": f"{WIDTH}x{HEIGHT}", "cpus": os.cpu_count(),
+                                 "image": f"{width}x{height}", "cpus": os.cpu_count(),
                                  "threads": args.threads}
     with tempfile.TemporaryDirectory() as tmp:
         model_dir = args.model or DEFAULT_MODEL_DIR
@@ -264,13 +284,16 @@ def main(argv: list[str] | None = None) -> int:
         predictor = Predictor({"learned": learned, "analytic": AnalyticPolicy()}, "learned")
         print(f"model {bundle.manifest.name} {bundle.manifest.version} "
               f"({bundle.manifest.num_points} points), {args.frames} frames x {args.repeats}, "
-              f"{WIDTH}x{HEIGHT}, onnxruntime threads {args.threads}")
-        columns = {"learned": time_predictor(predictor, "learned", data, args.repeats),
-                   "analytic": time_predictor(predictor, "analytic", data, args.repeats)}
+              f"{width}x{height}, onnxruntime threads {args.threads}")
+        columns = {"learned": time_predictor(predictor, "learned", data, args.repeats,
+                                             intrinsics),
+                   "analytic": time_predictor(predictor, "analytic", data, args.repeats,
+                                              intrinsics)}
         if args.stride is not None:
             strided = LearnedPolicy(bundle, FastPath(pixel_stride=args.stride))
             columns[f"stride{args.stride}"] = time_predictor(
-                Predictor({"learned": strided}, "learned"), "learned", data, args.repeats)
+                Predictor({"learned": strided}, "learned"), "learned", data, args.repeats,
+                intrinsics)
         if args.what_if:
             # Timing of preprocessing a model has NOT been trained with: for choosing the
             # parameters of the next dataset, never for serving.
@@ -279,12 +302,12 @@ def main(argv: list[str] | None = None) -> int:
             what_if = LearnedPolicy(bundle)
             what_if.preprocess_params = replace(what_if.preprocess_params, **typed)
             columns["what-if"] = time_predictor(Predictor({"learned": what_if}, "learned"),
-                                                "learned", data, args.repeats)
+                                                "learned", data, args.repeats, intrinsics)
             report["what_if"] = typed
         if args.plain:
             plain = LearnedPolicy(bundle, FastPath(lazy_normals=False, bucket_fps=False))
             columns["plain"] = time_predictor(Predictor({"learned": plain}, "learned"),
-                                              "learned", data, args.repeats)
+                                              "learned", data, args.repeats, intrinsics)
         print_stages("stages, decode + Predictor.predict (ms); 'plain' = learned without the "
                      "fast path", columns)
         report["stages"] = {name: {k: {"p50": percentile(v, 50), "p99": percentile(v, 99)}
@@ -293,7 +316,8 @@ def main(argv: list[str] | None = None) -> int:
         if not args.no_server:
             server: dict[str, dict[str, float]] = {}
             for name, policy in (("learned", None), ("analytic", "analytic")):
-                walls, in_route = time_server(model_dir, data, args.repeats, policy)
+                walls, in_route = time_server(model_dir, data, args.repeats, policy,
+                                              intrinsics)
                 server[name] = {"p50": percentile(walls, 50), "p99": percentile(walls, 99),
                                 "route_p50": percentile(in_route, 50),
                                 "route_p99": percentile(in_route, 99)}
@@ -316,7 +340,7 @@ def main(argv: list[str] | None = None) -> int:
                 policy = LearnedPolicy(load_bundle(net_dir, SessionConfig(
                     intra_op_threads=args.threads)))
                 stages = time_predictor(Predictor({"learned": policy}, "learned"), "learned",
-                                        data, args.repeats)
+                                        data, args.repeats, intrinsics)
                 row = {k: percentile(stages[k], 50)
                        for k in ("sample", "normals", "inference", "total", "cpu")}
                 row["num_points"] = num_points

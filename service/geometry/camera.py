@@ -178,6 +178,7 @@ def backproject(
     intrinsics: CameraIntrinsics,
     *,
     mask: np.ndarray | None = None,
+    stride: int = 1,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Back-project every valid depth pixel into the camera frame.
 
@@ -187,6 +188,8 @@ def backproject(
         intrinsics: must match the image size (else ``InvalidFieldError`` naming
             ``intrinsics.width`` / ``intrinsics.height``).
         mask: optional (H, W) bool; only True pixels are back-projected.
+        stride: only pixels (u, v) with u and v multiples of it are back-projected
+            (read straight from the strided image, not through a full-size mask).
 
     Returns:
         ``points_cam_m`` (N, 3) float32, camera frame, metres, in row-major pixel order;
@@ -194,16 +197,23 @@ def backproject(
     """
     depth_m = np.asarray(depth_m)
     check_image_shape(depth_m, intrinsics)
-    valid = valid_depth_mask(depth_m)
     if mask is not None:
         check_image_shape(np.asarray(mask), intrinsics, what="mask")
-        valid &= np.asarray(mask, dtype=bool)
+    k = max(1, int(stride))
+    sub = depth_m[::k, ::k]
+    valid = valid_depth_mask(sub)
+    if mask is not None:
+        valid &= np.asarray(mask, dtype=bool)[::k, ::k]
     flat = np.flatnonzero(valid)
-    z = depth_m.reshape(-1)[flat].astype(np.float32)
-    points_cam_m = pixel_rays(intrinsics).reshape(-1, 3)[flat] * z[:, None]
+    z = sub.reshape(-1)[flat] if k == 1 else sub[valid]
+    z = z.astype(np.float32, copy=False)
+    u = (flat % sub.shape[1]) * k
+    v = (flat // sub.shape[1]) * k
+    rays = pixel_rays(intrinsics)
+    points_cam_m = (rays.reshape(-1, 3)[flat] if k == 1 else rays[v, u]) * z[:, None]
     pixels_uv = np.empty((len(flat), 2), dtype=np.float32)
-    pixels_uv[:, 0] = flat % intrinsics.width
-    pixels_uv[:, 1] = flat // intrinsics.width
+    pixels_uv[:, 0] = u
+    pixels_uv[:, 1] = v
     return points_cam_m, pixels_uv
 
 

@@ -26,12 +26,18 @@ class Plane:
 
 
 def fit_plane_lstsq(points_m: np.ndarray) -> tuple[np.ndarray, float]:
-    """Least-squares plane through points (N >= 3, 3): (unit normal, offset)."""
+    """Least-squares plane through points (N >= 3, 3): (unit normal, offset), the normal
+    toward the origin where the plane misses it (offset >= 0).
+
+    The normal is the scatter matrix's eigenvector of the smallest eigenvalue (the last
+    right singular vector of the centred points, from a 3 x 3 problem)."""
     p = np.asarray(points_m, dtype=np.float64)
     centroid = p.mean(axis=0)
-    _, _, vt = np.linalg.svd(p - centroid, full_matrices=False)
-    normal = vt[2]
-    return normal, float(-normal @ centroid)
+    centred = p - centroid
+    _, vecs = np.linalg.eigh(centred.T @ centred)
+    normal = vecs[:, 0]
+    offset = float(-normal @ centroid)
+    return (-normal, -offset) if offset < 0 else (normal, offset)
 
 
 def dominant_plane(

@@ -210,25 +210,21 @@ def preprocess(
             late_mask = mask.astype(bool)
         else:
             pick = valid & mask.astype(bool)
-    if params.pixel_stride > 1:
-        strided = np.zeros_like(pick)
-        k = params.pixel_stride
-        strided[::k, ::k] = pick[::k, ::k]
-        pick = strided
-    points_cam, pixels_uv = backproject(depth_m, intrinsics, mask=pick)
+    points_cam, pixels_uv = backproject(depth_m, intrinsics, mask=pick,
+                                        stride=params.pixel_stride)
     timings["backproject"] = _elapsed_ms(start)
 
     start = time.perf_counter()
-    points_base = transform_points(T, points_cam)
     if workspace is not None:
         lo, hi = (np.asarray(b, dtype=np.float64).reshape(3) for b in workspace)
         if np.any(lo >= hi):
             raise InvalidFieldError("min must be below max on every axis", field="workspace")
-        inside = box_mask(points_base, lo, hi)
-        points_cam, points_base = points_cam[inside], points_base[inside]
-        pixels_uv = pixels_uv[inside]
+        inside = box_mask(transform_points(T, points_cam), lo, hi)
+        points_cam, pixels_uv = points_cam[inside], pixels_uv[inside]
     keep = voxel_downsample(points_cam, params.voxel_size_m)
-    points_cam, points_base, pixels_uv = points_cam[keep], points_base[keep], pixels_uv[keep]
+    points_cam, pixels_uv = points_cam[keep], pixels_uv[keep]
+    # Into the base frame after the downsampling: the same values, for a fifth of the points.
+    points_base = transform_points(T, points_cam)
     if params.outlier_method == "statistical":
         inlier = statistical_outlier_mask(
             points_cam, params.outlier_num_neighbors, params.outlier_std_ratio

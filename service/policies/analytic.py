@@ -58,7 +58,7 @@ __all__ = [
 logger = logging.getLogger(__name__)
 
 POLICY_NAME = "analytic"
-POLICY_VERSION = "2.0.0"
+POLICY_VERSION = "2.1.0"
 
 WARN_NO_CANDIDATES = "no surface off the support plane to grasp"
 
@@ -85,6 +85,10 @@ class AnalyticParams:
     #: Quality below this is not returned. Zero-quality candidates stay by default:
     #: verification may move them to a point that seals (an edge 5 mm away, say).
     min_quality: float = 0.0
+    #: Candidates are scored with footprints gathered from windows of at most this
+    #: half-width in samples (``DepthSurface``): a prior, which verification refines on
+    #: every pixel.
+    window_samples: int = 8
     suction: SuctionModelParams = field(default_factory=SuctionModelParams)
 
 
@@ -155,8 +159,8 @@ class AnalyticPolicy:
         n = min(p.num_candidates, len(pool))
         picks = pool[farthest_point_sampling(cloud.points_cam_m[pool], n)]
         contacts = cloud.points_cam_m[picks].astype(np.float64)
-        surface = scene.surface or DepthSurface(cloud.depth_m, cloud.intrinsics,
-                                                cloud.valid_mask)
+        surface = (scene.surface or DepthSurface(cloud.depth_m, cloud.intrinsics,
+                                                 cloud.valid_mask)).with_window(p.window_samples)
         normals, scores = score_observed(
             surface, scene.obstacles, scene, contacts,
             scene.instance_labels[picks], cup_radius_m, p.suction, collision="positive",

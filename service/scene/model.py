@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 from scipy import ndimage
@@ -199,6 +200,11 @@ class Scene:
     def gravity_cam(self) -> np.ndarray:
         return -self.up_cam
 
+    @cached_property
+    def _next_to_labelled(self) -> np.ndarray:
+        """(h, w) bool: grid cells within one cell (8-neighbourhood) of an instance's."""
+        return ndimage.binary_dilation(self.grid_labels >= 0, np.ones((3, 3), bool))
+
     def instance_at_pixels(self, pixels_uv: np.ndarray) -> np.ndarray:
         """(M,) int64 instance id at each pixel (M, 2): that of the nearest of the four
         surrounding grid cells that has one (-1: none), so a pixel on an object's rim
@@ -210,8 +216,9 @@ class Scene:
         col = np.clip(np.rint(g[:, 0]), 0, w - 1).astype(np.int64)
         row = np.clip(np.rint(g[:, 1]), 0, h - 1).astype(np.int64)
         best = np.where(ok, self.grid_labels[row, col], -1)
-        # Only where the nearest cell has none: the other cells around the pixel.
-        miss = np.flatnonzero(ok & (best < 0))
+        # Only where the nearest cell has none but a cell next to it has one: the other
+        # cells around the pixel.
+        miss = np.flatnonzero(ok & (best < 0) & self._next_to_labelled[row, col])
         if len(miss):
             gm = g[miss]
             sub = np.full(len(miss), -1, dtype=np.int64)
@@ -595,7 +602,8 @@ def smoothed_depth(depth_m: np.ndarray, valid: np.ndarray | None, radius_px: int
     size = 2 * radius_px + 1
     # Window mean and variance from running sums, about a reference depth so that the
     # float32 sums keep sub-millimetre precision.
-    ref = float(np.median(depth[ok])) if ok.any() else 0.0
+    # (the median of every 16th reading: any depth near the surface's will do).
+    ref = float(np.median(depth[ok][::16])) if ok.any() else 0.0
     zc = np.where(ok, depth - ref, 0.0).astype(np.float32)
     count = ndimage.uniform_filter(ok.astype(np.float32), size, mode="nearest")
     mean = ndimage.uniform_filter(zc, size, mode="nearest")
@@ -685,15 +693,17 @@ def build_scene(cloud: Cloud, params: SceneParams | None = None) -> Scene:
         extent = _Extent(local[inl, :2], params.extent_margin_m)
         with np.errstate(invalid="ignore"):
             band = grid.valid & (heights <= params.max_height_m)
-        over = np.zeros(h * w, dtype=bool)
-        over[band.reshape(-1)] = extent.contains(local[band.reshape(-1), :2])
-        over = over.reshape(h, w)
-        with np.errstate(invalid="ignore"):
-            roi = band & over & (heights > params.min_height_m)
             above = grid.valid & (heights > params.min_height_m)
+
+        def over_extent(cells: np.ndarray) -> np.ndarray:
+            out = np.zeros(h * w, dtype=bool)
+            out[cells.reshape(-1)] = extent.contains(local[cells.reshape(-1), :2])
+            return out.reshape(h, w)
+
+        roi = over_extent(band & above)
         if roi.sum() < params.min_instance_cells:
             warnings.append(WARN_NOTHING_ON_SUPPORT)
-            roi = grid.valid & over & (heights <= params.max_height_m)
+            roi = over_extent(band)
             heights = np.where(roi, np.maximum(heights, 0.0) + params.min_height_m, heights)
         else:
             walls = _walls(grid.points[roi], heights[roi], up, int(grid.valid.sum()),
@@ -759,11 +769,11 @@ def build_scene(cloud: Cloud, params: SceneParams | None = None) -> Scene:
     if support is not None:
         row_height = (pts @ support.normal + support.offset).astype(np.float32)
         row_roi = row_height <= params.max_height_m
+        if WARN_NOTHING_ON_SUPPORT not in warnings:
+            row_roi &= row_height > params.min_height_m
         if extent is not None:
             idx = np.flatnonzero(row_roi)
             row_roi[idx] = extent.contains(pts[idx] @ basis[:2].T)
-        if WARN_NOTHING_ON_SUPPORT not in warnings:
-            row_roi &= row_height > params.min_height_m
         for normal, offset in walls:
             row_roi &= pts @ normal + offset > params.wall_distance_m
     else:

@@ -33,6 +33,7 @@ as stated: 1 mm band, every bin needs a point.
 
 from __future__ import annotations
 
+import copy
 import math
 from dataclasses import dataclass
 from typing import Protocol
@@ -134,6 +135,13 @@ class SurfaceIndex:
 DEPTH_WINDOW_SAMPLES = 16
 
 
+def _window_offsets(n: int) -> np.ndarray:
+    """(P, 2) integer (du, dv) of a disc of half-width ``n`` samples."""
+    dv, du = np.mgrid[-n : n + 1, -n : n + 1]
+    disc = du * du + dv * dv <= (n + 1) ** 2
+    return np.stack([du[disc], dv[disc]], axis=1)
+
+
 class DepthSurface:
     """The observed surface of a depth image, queried through the image grid.
 
@@ -168,12 +176,18 @@ class DepthSurface:
         self.window_samples = int(window_samples)
         self.rays = pixel_rays(intrinsics)[::stride, ::stride]
         self._focal = min(intrinsics.fx, intrinsics.fy) / stride
-        n = self.window_samples
-        dv, du = np.mgrid[-n : n + 1, -n : n + 1]
-        disc = du * du + dv * dv <= (n + 1) ** 2
-        self._offsets = np.stack([du[disc], dv[disc]], axis=1)  # (P, 2)
+        self._offsets = _window_offsets(self.window_samples)
         self._depth_flat = self.depth_m.reshape(-1)
         self._rays_flat = self.rays.reshape(-1, 3)
+
+    def with_window(self, window_samples: int) -> DepthSurface:
+        """The same surface (shared arrays) gathered with another window bound: a
+        smaller one reads wide footprints every other pixel or sparser, for a coarse,
+        cheaper pass."""
+        other = copy.copy(self)
+        other.window_samples = int(window_samples)
+        other._offsets = _window_offsets(other.window_samples)
+        return other
 
     def _half_windows(self, centres: np.ndarray, radius_m: float) -> np.ndarray:
         z = np.maximum(centres[:, 2] - radius_m, 1e-3)

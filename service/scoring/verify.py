@@ -9,8 +9,11 @@ probability, or the analytic quality). For the best ``num_verified`` of them thi
    full-resolution depth image);
 3. scores every try on the observed surface: seal on the depth image, approach from a
    plane fitted over the cup's footprint, wrench about the instance's estimated centre
-   of mass, collision of the cup body with the observed scene;
-4. keeps, per candidate, the try of highest quality, and scores it
+   of mass -- first with wide footprints read sparser, then, for each candidate's best
+   ``fine_tries`` and the candidate itself, on every pixel;
+4. keeps, per candidate, the try of highest quality (seal * wrench, zero where the cup
+   body collides with the observed scene: checked best try first, so only the tries
+   that could win are checked), and scores it
    ``quality ** (1 - prior_weight) * prior ** prior_weight``.
 
 Instances the image border cuts are not candidates while an uncut instance has one.
@@ -58,6 +61,12 @@ class VerifyParams:
     centre_proposals: int = 6
     refine_radius_m: float = 0.015
     ring_points: int = 6
+    #: Every try is first scored with footprints gathered from windows of at most this
+    #: half-width in samples (strided beyond: at 0.6 m a 1 cm cup spans about 16 pixels
+    #: of a 615-pixel focal length, read every other pixel); the ``fine_tries`` best of
+    #: each candidate, and the candidate itself, are then scored on every pixel.
+    coarse_window_samples: int = 8
+    fine_tries: int = 1
     prior_weight: float = 0.3
     quality_floor: float = 0.01
     suction: SuctionModelParams = field(default_factory=SuctionModelParams)
@@ -406,6 +415,17 @@ def verify_candidates(
         ok &= ~excluded_mask(transform_points(cloud.T_base_cam, pts), exclude)
         ok[::tries] = True  # the candidates themselves are outside already
     idx = np.flatnonzero(ok)
+    if params.coarse_window_samples < surface.window_samples:
+        # Coarse pass over every try, wide footprints read sparser; only each
+        # candidate's best few and the candidate itself go on to the full reading.
+        _, rough = score_observed(surface.with_window(params.coarse_window_samples), None,
+                                  scene, pts[idx], instance[owner[idx]], cup_radius_m,
+                                  params.suction, collision="none")
+        order = np.lexsort((idx, -rough.quality, owner[idx]))
+        start = np.searchsorted(owner[idx][order], owner[idx][order])
+        rank = np.empty(len(idx), dtype=np.int64)
+        rank[order] = np.arange(len(idx)) - start
+        idx = idx[(rank < params.fine_tries) | (idx % tries == 0)]
     normals, sc = score_observed(surface, None, scene, pts[idx], instance[owner[idx]],
                                  cup_radius_m, params.suction, collision="none")
     # Best try per candidate: highest quality, the earliest (the candidate itself) on

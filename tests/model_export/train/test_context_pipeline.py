@@ -184,9 +184,11 @@ def test_learned_policy_feeds_the_context_and_serves_end_to_end(context_bundle):
     context = object_context(cloud.points_cam_m, rows, scene, T_base_cam[:3, :3])
     assert context[:, 7].mean() > 0.9  # the input is drawn from the object instances
     want = policy.bundle.session.run(cloud.points_base_m[rows], normals, context)
-    best = rows[want.sample_indices[np.argmax(want.sample_scores)]]
-    assert got.indices[0] == best or got.scores[0] == pytest.approx(want.sample_scores.max(),
-                                                                    abs=1e-5)
+    # The policy's best candidate is the best of the sampler's picks and of every input
+    # point's classifier score.
+    scores = np.concatenate([want.sample_scores, want.point_scores])
+    best = np.concatenate([rows[want.sample_indices], rows])[np.argmax(scores)]
+    assert got.indices[0] == best or got.scores[0] == pytest.approx(scores.max(), abs=1e-5)
     # Zeroed context changes the answer: the graph really reads it.
     blind = policy.bundle.session.run(cloud.points_base_m[rows], normals, np.zeros_like(context))
     assert not np.allclose(blind.point_scores, want.point_scores)
