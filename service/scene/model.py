@@ -133,6 +133,9 @@ class SceneParams:
     #: window (r = this) where the window holds no edge (depth span under the step).
     surface_smoothing_px: int = 1
     smoothing_max_step_m: float = 0.008
+    #: A pixel with no reading is filled with the mean of its window's readings where
+    #: at least this many of them agree (``smoothed_depth``); None: holes stay holes.
+    hole_fill_min_readings: int | None = 3
     #: Components with fewer grid cells are noise, not objects.
     min_instance_cells: int = 20
     #: Cell of the support-plane raster used for the extruded centre of mass.
@@ -589,29 +592,42 @@ def _extruded_com(
 
 
 def smoothed_depth(depth_m: np.ndarray, valid: np.ndarray | None, radius_px: int,
-                   max_step_m: float) -> np.ndarray:
+                   max_step_m: float, fill_min_readings: int | None = None) -> np.ndarray:
     """(H, W) float32 depth averaged over a (2r+1)^2 window where every reading of the
     window is valid and their standard deviation is within half ``max_step_m`` (a flat
     or gently curved surface); the raw reading elsewhere (edges, holes). Cuts the
     sensor's pixel noise, which the seal's fit term reads as a rough surface, without
-    blurring edges."""
+    blurring edges.
+
+    A pixel with no reading whose window holds at least ``fill_min_readings`` readings
+    (None: no filling) that agree in the same way gets their mean: a sensor whose
+    depth is registered into a larger image (every other row empty) or a few dropouts
+    leave a surface the cup's ring can be read on, while a hole at an edge, where the
+    readings disagree,
+    stays a hole. NaN where no reading remains."""
     depth = np.asarray(depth_m, dtype=np.float32)
-    if radius_px <= 0:
-        return depth
     ok = valid if valid is not None else np.isfinite(depth) & (depth > 0)
+    if radius_px <= 0:
+        return np.where(ok, depth, np.nan).astype(np.float32)
     size = 2 * radius_px + 1
-    # Window mean and variance from running sums, about a reference depth so that the
-    # float32 sums keep sub-millimetre precision.
-    # (the median of every 16th reading: any depth near the surface's will do).
+    # Window sums about a reference depth (the median of every 16th reading: any depth
+    # near the surface's), so that the float32 sums keep sub-millimetre precision.
     ref = float(np.median(depth[ok][::16])) if ok.any() else 0.0
     zc = np.where(ok, depth - ref, 0.0).astype(np.float32)
     count = ndimage.uniform_filter(ok.astype(np.float32), size, mode="nearest")
-    mean = ndimage.uniform_filter(zc, size, mode="nearest")
-    var = ndimage.uniform_filter(zc * zc, size, mode="nearest") - mean * mean
+    total = ndimage.uniform_filter(zc, size, mode="nearest")
+    square = ndimage.uniform_filter(zc * zc, size, mode="nearest")
+    share = np.maximum(count, 1e-6)
+    mean = total / share
+    var = square / share - mean * mean
     # A window holding an edge varies by far more than the step allows.
-    smooth = ok & (count > 1.0 - 1e-3) & (var <= (max_step_m / 2) ** 2)
+    agree = var <= (max_step_m / 2) ** 2
+    smooth = ok & (count > 1.0 - 1e-3) & agree
+    fill = np.zeros_like(ok) if fill_min_readings is None else (
+        ~ok & (count * size * size >= max(1, fill_min_readings) - 1e-3) & agree)
     mean = mean + ref
-    return np.where(smooth, mean, depth).astype(np.float32)
+    out = np.where(ok, depth, np.nan)
+    return np.where(smooth | fill, mean, out).astype(np.float32)
 
 
 #: Pixels around the instances' bounding box that the smoothing also covers (a cup's
@@ -625,17 +641,20 @@ def _observed_surface(cloud: Cloud, labels: np.ndarray, stride: int, params: Sce
     box (plus a margin), the raw reading elsewhere."""
     assert cloud.depth_m is not None
     depth = np.asarray(cloud.depth_m, dtype=np.float32)
+    valid = (cloud.valid_mask if cloud.valid_mask is not None
+             else np.isfinite(depth) & (depth > 0))
+    out = np.where(valid, depth, np.nan).astype(np.float32)
     rows, cols = np.nonzero(labels >= 0)
     if params.surface_smoothing_px <= 0 or len(rows) == 0:
-        return depth
+        return out
     h, w = depth.shape
     m = SMOOTHING_MARGIN_PX
     r0, r1 = max(0, rows.min() * stride - m), min(h, (rows.max() + 1) * stride + m)
     c0, c1 = max(0, cols.min() * stride - m), min(w, (cols.max() + 1) * stride + m)
-    valid = cloud.valid_mask[r0:r1, c0:c1] if cloud.valid_mask is not None else None
-    out = depth.copy()
-    out[r0:r1, c0:c1] = smoothed_depth(depth[r0:r1, c0:c1], valid, params.surface_smoothing_px,
-                                       params.smoothing_max_step_m)
+    out[r0:r1, c0:c1] = smoothed_depth(depth[r0:r1, c0:c1], valid[r0:r1, c0:c1],
+                                       params.surface_smoothing_px,
+                                       params.smoothing_max_step_m,
+                                       params.hole_fill_min_readings)
     return out
 
 
@@ -815,5 +834,5 @@ def build_scene(cloud: Cloud, params: SceneParams | None = None) -> Scene:
                                stride=grid.stride, window_samples=OBSTACLE_WINDOW_SAMPLES),
         warnings=tuple(warnings),
         surface=DepthSurface(_observed_surface(cloud, grid_labels, grid.stride, params),
-                             cloud.intrinsics, cloud.valid_mask),
+                             cloud.intrinsics),
     )

@@ -130,6 +130,11 @@ class SurfaceIndex:
         return np.full(len(centres_m), self._spacing_m)
 
 
+#: Half-width in pixels of the window whose share of readings sets the sample spacing
+#: of ``DepthSurface`` (a sparse sensor's pattern, not a single hole), and the least
+#: share counted.
+DENSITY_WINDOW_PX = 8
+MIN_DENSITY = 0.1
 #: Half-width (in samples) of the image window DepthSurface gathers per centre; wider
 #: windows are strided so the cost per candidate stays bounded.
 DEPTH_WINDOW_SAMPLES = 16
@@ -229,9 +234,31 @@ class DepthSurface:
         return owner[near].astype(np.int64), points[near]
 
     def sample_spacing_m(self, centres_m: np.ndarray, radius_m: float) -> np.ndarray | None:
-        # One pixel at depth z spans z / f; strided windows sample every stride-th pixel.
+        # One pixel at depth z spans z / f; strided windows sample every stride-th pixel;
+        # where only a share of the pixels hold a reading (a sensor whose depth is
+        # registered into a larger image leaves every other row empty, say) the readings
+        # lie 1 / sqrt(share) further apart.
         centres = np.asarray(centres_m, dtype=np.float64).reshape(-1, 3)
-        return centres[:, 2] / self._focal * self._strides(centres, radius_m)
+        spacing = centres[:, 2] / self._focal * self._strides(centres, radius_m)
+        return spacing / np.sqrt(self.reading_density(centres))
+
+    def reading_density(self, centres_m: np.ndarray) -> np.ndarray:
+        """(M,) share of the pixels holding a reading in the (2n+1)^2 window around
+        each centre's pixel (n = ``DENSITY_WINDOW_PX``), at least ``MIN_DENSITY``."""
+        centres = np.asarray(centres_m, dtype=np.float64).reshape(-1, 3)
+        if len(centres) == 0:
+            return np.ones(0)
+        uv = np.rint(project(centres, self.intrinsics) / self.stride)
+        ok = np.all(np.isfinite(uv), axis=1)
+        uv = np.where(ok[:, None], uv, 0).astype(np.int64)
+        n = max(1, DENSITY_WINDOW_PX // self.stride)
+        steps = np.arange(-n, n + 1)
+        height, width = self.depth_m.shape
+        rows = np.clip(uv[:, 1:2] + steps[None, :], 0, height - 1)  # (M, 2n+1)
+        cols = np.clip(uv[:, 0:1] + steps[None, :], 0, width - 1)
+        window = np.isfinite(self.depth_m[rows[:, :, None], cols[:, None, :]])
+        share = window.reshape(len(centres), -1).mean(axis=1)
+        return np.where(ok, np.maximum(share, MIN_DENSITY), 1.0)
 
 
 @dataclass(frozen=True)
