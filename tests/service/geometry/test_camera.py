@@ -138,3 +138,18 @@ def test_a_mask_of_the_wrong_size_names_the_mask() -> None:
     with pytest.raises(InvalidFieldError) as info:
         backproject(np.ones((480, 640), np.float32), INTR, mask=np.ones((10, 10), bool))
     assert info.value.field == "mask"
+
+
+@pytest.mark.parametrize("stride", [1, 2, 3])
+def test_strided_backprojection_is_the_strided_mask_of_the_full_one(stride: int) -> None:
+    rng = np.random.default_rng(stride)
+    depth = rng.uniform(0.3, 2.0, (INTR.height, INTR.width)).astype(np.float32)
+    depth[rng.random(depth.shape) < 0.2] = 0.0
+    depth[5, 7] = np.nan
+    mask = rng.random(depth.shape) < 0.7
+    full_mask = np.zeros_like(mask)
+    full_mask[::stride, ::stride] = mask[::stride, ::stride]
+    want_points, want_uv = backproject(depth, INTR, mask=full_mask)
+    points, uv = backproject(depth, INTR, mask=mask, stride=stride)
+    np.testing.assert_array_equal(uv, want_uv)
+    np.testing.assert_array_equal(points, want_points)

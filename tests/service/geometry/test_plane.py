@@ -65,3 +65,17 @@ def test_find_support_refuses_a_plane_too_tilted_from_up() -> None:
     assert find_support(points, sideways, 0.005, np.random.default_rng(1)) is None
     up = np.array([0.0, 0.0, -1.0])
     assert find_support(points, up, 0.005, np.random.default_rng(1)) is not None
+
+
+def test_the_least_squares_plane_is_the_last_singular_vector_facing_the_origin() -> None:
+    from service.geometry.plane import fit_plane_lstsq
+
+    rng = np.random.default_rng(5)
+    xy = rng.uniform(-0.3, 0.3, (500, 2))
+    points = np.column_stack([xy, 0.7 + 0.2 * xy[:, 0] + rng.normal(0, 0.001, 500)])
+    normal, offset = fit_plane_lstsq(points)
+    centred = points - points.mean(axis=0)
+    want = np.linalg.svd(centred, full_matrices=False)[2][2]
+    assert abs(abs(float(normal @ want)) - 1.0) < 1e-9
+    assert offset > 0 and abs(np.linalg.norm(normal) - 1.0) < 1e-12
+    np.testing.assert_allclose(points @ normal + offset, 0.0, atol=0.005)

@@ -104,3 +104,36 @@ def test_instance_at_pixels_reads_the_grid(depth):
     rows = box.rows
     assert len(rows) > 50
     np.testing.assert_array_equal(scene.instance_at_pixels(cloud.pixels_uv[rows]), box.id)
+
+
+def test_holes_where_the_readings_agree_are_filled_and_edges_stay_holes() -> None:
+    from service.scene.model import smoothed_depth
+
+    depth = np.full((40, 60), 0.6, dtype=np.float32)
+    depth[:, 30:] = 0.5  # a 10 cm step: an edge
+    depth += np.random.default_rng(0).normal(0.0, 0.0005, depth.shape).astype(np.float32)
+    valid = np.ones(depth.shape, dtype=bool)
+    valid[1::2, :] = False  # every other row empty, as a registered sensor leaves it
+    valid[:, 29:31] = False  # and a hole along the edge
+    out = smoothed_depth(np.where(valid, depth, 0.0), valid, 1, 0.008, fill_min_readings=3)
+    filled = np.isfinite(out)
+    assert filled[5:35, 2:27].all() and filled[5:35, 33:58].all()
+    assert abs(float(np.nanmedian(out[5:35, 2:27])) - 0.6) < 0.001
+    assert not filled[1::2, 29:31].any()  # the readings around it disagree by 10 cm
+    kept = smoothed_depth(np.where(valid, depth, 0.0), valid, 1, 0.008)
+    assert not np.isfinite(kept[~valid]).any()  # no filling unless asked
+
+
+def test_sparse_readings_count_as_a_wider_sample_spacing() -> None:
+    from service.scoring.suction import DepthSurface
+
+    depth = np.full((INTR.height, INTR.width), 0.6, dtype=np.float32)
+    dense = DepthSurface(depth, INTR)
+    sparse_depth = depth.copy()
+    sparse_depth[1::2, :] = 0.0
+    sparse = DepthSurface(sparse_depth, INTR)
+    centre = np.array([[0.0, 0.0, 0.6]])
+    np.testing.assert_allclose(dense.reading_density(centre), 1.0)
+    assert abs(float(sparse.reading_density(centre)[0]) - 0.5) < 0.05
+    ratio = sparse.sample_spacing_m(centre, 0.015) / dense.sample_spacing_m(centre, 0.015)
+    assert abs(float(ratio[0]) - np.sqrt(2.0)) < 0.1

@@ -11,7 +11,7 @@ from service.geometry.synthetic import Box, Scene, look_at, render_depth
 from service.policies.analytic import ANALYTIC_PREPROCESS
 from service.pose.ranking import spread_order
 from service.scene import build_scene
-from service.scoring.verify import verify_candidates
+from service.scoring.verify import VerifyParams, verify_candidates
 from service.types import ExcludeSphere
 
 INTR = CameraIntrinsics(fx=600.0, fy=600.0, cx=319.5, cy=239.5, width=640, height=480)
@@ -72,3 +72,49 @@ def test_the_fallback_order_alternates_between_instances() -> None:
     assert sorted(order.tolist()) == [0, 1, 2, 3, 4]
     np.testing.assert_array_equal(spread_order(scores, np.arange(5), groups, decay=1.0),
                                   np.arange(5))
+
+
+def test_collisions_checked_best_first_choose_as_checking_every_try() -> None:
+    from service.scoring.suction import collision_mask
+    from service.scoring.verify import _best_tries
+
+    cloud, scene = _cloud_and_scene()
+    rng = np.random.default_rng(4)
+    rows = rng.choice(np.flatnonzero(scene.instance_labels >= 0), 40)
+    # A cluttered set of tries: 8 candidates of 5 tries, some of them near the box's
+    # side (the cup body there reaches the table or the box), some scoring zero.
+    contacts = cloud.points_cam_m[rows].astype(np.float64)
+    normals = -contacts / np.linalg.norm(contacts, axis=1, keepdims=True)
+    tilt = rng.normal(0.0, 0.6, normals.shape)
+    normals = normals + tilt
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    owner = np.repeat(np.arange(8), 5)
+    free = rng.uniform(0.0, 1.0, 40) * (rng.random(40) > 0.3)
+    best, hits = _best_tries(scene.obstacles, contacts, normals, owner, free, 0.01,
+                             VerifyParams().suction)
+    every = collision_mask(scene.obstacles, contacts, -normals, 0.01, VerifyParams().suction)
+    assert every.any() and not every.all()
+    quality = free * (1.0 - every)
+    order = np.lexsort((np.arange(40), -quality, owner))
+    first = np.r_[True, owner[order][1:] != owner[order][:-1]]
+    np.testing.assert_array_equal(best, order[first])
+    checked = hits > 0
+    assert np.all(every[checked])  # what was found colliding does collide
+    np.testing.assert_array_equal(hits[best] > 0, every[best])
+
+
+def test_the_coarse_pass_keeps_each_candidates_own_point_and_changes_little() -> None:
+    from dataclasses import replace
+
+    cloud, scene = _cloud_and_scene()
+    on = np.flatnonzero(scene.instance_labels >= 0)
+    rows = on[:: max(1, len(on) // 10)][:10]
+    prior = np.linspace(0.9, 0.5, len(rows))
+    fine = verify_candidates(cloud, scene, rows, prior, None, 0.01,
+                             replace(VerifyParams(), coarse_window_samples=10**6))
+    two_pass = verify_candidates(cloud, scene, rows, prior, None, 0.01, VerifyParams())
+    np.testing.assert_array_equal(fine.source_rows, two_pass.source_rows)
+    # Each candidate ends on a try scored on every pixel: at most as good as the best
+    # of all its tries scored that way.
+    assert np.all(two_pass.quality <= fine.quality + 1e-9)
+    assert np.median(np.abs(two_pass.scores - fine.scores)) < 0.05
