@@ -86,9 +86,10 @@ class AnalyticParams:
     #: verification may move them to a point that seals (an edge 5 mm away, say).
     min_quality: float = 0.0
     #: Candidates are scored with footprints gathered from windows of at most this
-    #: half-width in samples (``DepthSurface``): a prior, which verification refines on
-    #: every pixel.
-    window_samples: int = 8
+    #: half-width in samples (``DepthSurface``; 16 is its default): smaller is cheaper
+    #: and coarser, and verification rescoring the best on every pixel. At 8 it halved
+    #: the policy's time and cost 5 % of single held-out objects' top-1.
+    window_samples: int = 16
     suction: SuctionModelParams = field(default_factory=SuctionModelParams)
 
 

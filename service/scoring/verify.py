@@ -9,8 +9,8 @@ probability, or the analytic quality). For the best ``num_verified`` of them thi
    full-resolution depth image);
 3. scores every try on the observed surface: seal on the depth image, approach from a
    plane fitted over the cup's footprint, wrench about the instance's estimated centre
-   of mass -- first with wide footprints read sparser, then, for each candidate's best
-   ``fine_tries`` and the candidate itself, on every pixel;
+   of mass (optionally first with wide footprints read sparser, then, for each
+   candidate's best ``fine_tries`` and the candidate itself, on every pixel);
 4. keeps, per candidate, the try of highest quality (seal * wrench, zero where the cup
    body collides with the observed scene: checked best try first, so only the tries
    that could win are checked), and scores it
@@ -61,12 +61,15 @@ class VerifyParams:
     centre_proposals: int = 6
     refine_radius_m: float = 0.015
     ring_points: int = 6
-    #: Every try is first scored with footprints gathered from windows of at most this
+    #: With ``coarse_window_samples`` below the surface's own window bound (16), every
+    #: try is first scored with footprints gathered from windows of at most that
     #: half-width in samples (strided beyond: at 0.6 m a 1 cm cup spans about 16 pixels
-    #: of a 615-pixel focal length, read every other pixel); the ``fine_tries`` best of
-    #: each candidate, and the candidate itself, are then scored on every pixel.
-    coarse_window_samples: int = 8
-    fine_tries: int = 1
+    #: of a 615-pixel focal length, read every other pixel at 8), and only the
+    #: ``fine_tries`` best of each candidate and the candidate itself are scored on
+    #: every pixel. Off by default: at 8 it saved about 6 ms of 2-core CPU per request
+    #: and cost one or two held-out scenes in 60 (docs/PERFORMANCE.md).
+    coarse_window_samples: int = 16
+    fine_tries: int = 2
     prior_weight: float = 0.3
     quality_floor: float = 0.01
     suction: SuctionModelParams = field(default_factory=SuctionModelParams)
