@@ -183,7 +183,9 @@ class DepthSurface:
         self._focal = min(intrinsics.fx, intrinsics.fy) / stride
         self._offsets = _window_offsets(self.window_samples)
         self._depth_flat = self.depth_m.reshape(-1)
-        self._rays_flat = self.rays.reshape(-1, 3)
+        # The rays' x and y, each contiguous (z is 1): gathered per window pixel.
+        self._rays_x = np.ascontiguousarray(self.rays[..., 0]).reshape(-1)
+        self._rays_y = np.ascontiguousarray(self.rays[..., 1]).reshape(-1)
 
     def with_window(self, window_samples: int) -> DepthSurface:
         """The same surface (shared arrays) gathered with another window bound: a
@@ -205,33 +207,58 @@ class DepthSurface:
     def neighbourhoods(
         self, centres_m: np.ndarray, radius_m: float
     ) -> tuple[np.ndarray, np.ndarray]:
+        owner, points, _ = self.gather(centres_m, radius_m)
+        return owner, points
+
+    def gather(
+        self, centres_m: np.ndarray, radius_m: float
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``neighbourhoods`` with each point's squared distance to its centre:
+        (owner (K,) int64, points (K, 3) float32, squared distances (K,) float32)."""
         centres = np.asarray(centres_m, dtype=np.float64).reshape(-1, 3)
         if len(centres) == 0:
-            return np.zeros(0, np.int64), np.zeros((0, 3), np.float32)
+            return np.zeros(0, np.int64), np.zeros((0, 3), np.float32), np.zeros(0, np.float32)
         uv = np.rint(project(centres, self.intrinsics) / self.stride)
         ok = np.all(np.isfinite(uv), axis=1)
         # A centre behind the camera gets a window far off the image: no neighbours.
-        uv = np.where(ok[:, None], uv, -(10**6)).astype(np.int32)
+        uv = np.where(ok[:, None], uv, -(10**6)).astype(np.int64)
         stride = self._strides(centres, radius_m)
         # Only the offsets some centre needs: the window shrinks with the query radius.
         half = int(min(self.window_samples, np.max(np.ceil(
             self._half_windows(centres, radius_m) / stride))))
         offsets = self._offsets[np.max(np.abs(self._offsets), axis=1) <= half]
         offsets = offsets[np.sum(offsets.astype(np.int64) ** 2, axis=1) <= (half + 1) ** 2]
-        step = stride.astype(np.int32)[:, None]
-        cols = uv[:, 0:1] + offsets[None, :, 0].astype(np.int32) * step
-        rows = uv[:, 1:2] + offsets[None, :, 1].astype(np.int32) * step
         height, width = self.depth_m.shape
-        inside = (cols >= 0) & (cols < width) & (rows >= 0) & (rows < height)
-        flat = (rows * width + cols)[inside]
-        owner = np.broadcast_to(np.arange(len(centres))[:, None], cols.shape)[inside]
-        z = self._depth_flat[flat]
-        keep = np.isfinite(z)
-        flat, owner, z = flat[keep], owner[keep], z[keep]
-        points = self._rays_flat[flat] * z[:, None]
-        d = points - centres.astype(np.float32)[owner]
-        near = np.einsum("ij,ij->i", d, d) <= radius_m * radius_m
-        return owner[near].astype(np.int64), points[near]
+        reach = half * stride
+        interior = np.all((uv - reach[:, None] >= 0)
+                          & (uv + reach[:, None] < np.array([width, height])), axis=1)
+        # Offsets as steps in the flattened image; every window inside the image (the
+        # usual case) needs no bounds test.
+        steps = offsets[:, 1].astype(np.int64) * width + offsets[:, 0]
+        centre_flat = uv[:, 1] * width + uv[:, 0]
+        same_stride = bool(np.all(stride == stride[0]))
+        if np.all(interior):
+            flat = centre_flat[:, None] + (steps[None, :] * int(stride[0]) if same_stride
+                                           else steps[None, :] * stride[:, None])
+            z = self._depth_flat[flat]
+        else:
+            step = stride[:, None]
+            cols = uv[:, 0:1] + offsets[None, :, 0] * step
+            rows = uv[:, 1:2] + offsets[None, :, 1] * step
+            inside = (cols >= 0) & (cols < width) & (rows >= 0) & (rows < height)
+            flat = np.where(inside, rows * width + cols, 0)
+            z = np.where(inside, self._depth_flat[flat], np.nan)
+        # The window's points, their distance to the centre, on the (centre, offset)
+        # grid; a missing reading (NaN) is never near.
+        c = centres.astype(np.float32)
+        x = self._rays_x[flat] * z
+        y = self._rays_y[flat] * z
+        dist_sq = (x - c[:, 0:1]) ** 2 + (y - c[:, 1:2]) ** 2 + (z - c[:, 2:3]) ** 2
+        with np.errstate(invalid="ignore"):
+            near = dist_sq <= radius_m * radius_m
+        owner, _ = np.nonzero(near)
+        points = np.stack([x[near], y[near], z[near]], axis=1)
+        return owner, points, dist_sq[near]
 
     def sample_spacing_m(self, centres_m: np.ndarray, radius_m: float) -> np.ndarray | None:
         # One pixel at depth z spans z / f; strided windows sample every stride-th pixel;
@@ -341,9 +368,10 @@ def seal_scores(
     query_radius = math.hypot(r + float(band.max()), height_window)
     owner, points = surface.neighbourhoods(contacts, query_radius)
     d = np.asarray(points, dtype=np.float64) - contacts[owner]
-    local = np.einsum("kij,kj->ki", frames[owner], d)  # (K, 3) in x', y', z'
-    zp = local[:, 2]
-    rho = np.hypot(local[:, 0], local[:, 1])
+    # Height z' along the cup's axis and distance rho from it; x' and y' (for the
+    # angle) only on the ring.
+    zp = np.einsum("ij,ij->i", d, frames[owner, 2])
+    rho = np.sqrt(np.maximum(np.einsum("ij,ij->i", d, d) - zp * zp, 0.0))
     in_window = np.abs(zp) <= height_window
 
     intruded = np.zeros(num, dtype=bool)
@@ -351,7 +379,9 @@ def seal_scores(
     intruded[owner[hit]] = True
 
     ring = in_window & (np.abs(rho - r) < band[owner])
-    angle = np.arctan2(local[ring, 1], local[ring, 0])
+    d_ring, ring_frames = d[ring], frames[owner[ring]]
+    angle = np.arctan2(np.einsum("ij,ij->i", d_ring, ring_frames[:, 1]),
+                       np.einsum("ij,ij->i", d_ring, ring_frames[:, 0]))
     bin_idx = np.floor((angle + math.pi) / (2 * math.pi) * bins).astype(np.int64) % bins
     heights_flat = np.full(num * bins, -np.inf)
     np.maximum.at(heights_flat, owner[ring] * bins + bin_idx, zp[ring])

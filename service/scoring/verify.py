@@ -112,15 +112,20 @@ class GatheredSurface:
         self.surface = surface
         self.centres_m = np.asarray(centres_m, dtype=np.float64)
         self.radius_m = radius_m
-        self.owner, self.points = surface.neighbourhoods(self.centres_m, radius_m)
-        d = np.asarray(self.points, dtype=np.float64) - self.centres_m[self.owner]
-        self._dist_sq = np.einsum("ij,ij->i", d, d)
+        if isinstance(surface, DepthSurface):
+            self.owner, self.points, self._dist_sq = surface.gather(self.centres_m, radius_m)
+        else:
+            self.owner, self.points = surface.neighbourhoods(self.centres_m, radius_m)
+            d = np.asarray(self.points, dtype=np.float64) - self.centres_m[self.owner]
+            self._dist_sq = np.einsum("ij,ij->i", d, d)
 
     def neighbourhoods(
         self, centres_m: np.ndarray, radius_m: float
     ) -> tuple[np.ndarray, np.ndarray]:
         if radius_m > self.radius_m + 1e-12 or not np.array_equal(centres_m, self.centres_m):
             return self.surface.neighbourhoods(centres_m, radius_m)
+        if radius_m >= self.radius_m:
+            return self.owner, self.points
         keep = self._dist_sq <= radius_m * radius_m
         return self.owner[keep], self.points[keep]
 
