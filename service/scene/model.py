@@ -138,6 +138,10 @@ class SceneParams:
     hole_fill_min_readings: int | None = 3
     #: Components with fewer grid cells are noise, not objects.
     min_instance_cells: int = 20
+    #: An instance must rise this much above the cells around it (a ring this many cells
+    #: wide): a bin floor sagging or ridged past ``min_height_m`` is not an object.
+    min_prominence_m: float = 0.008
+    prominence_ring_cells: int = 2
     #: Cell of the support-plane raster used for the extruded centre of mass.
     com_cell_m: float = 0.005
     #: The centre of mass is this blend of the footprint box's centre (1) and the
@@ -487,15 +491,47 @@ def _components(grid: _Grid, roi: np.ndarray, params: SceneParams, focal: float)
     return out
 
 
-def _cut_by_border(grid: _Grid, above: np.ndarray, labels: np.ndarray, border: np.ndarray,
-                   num: int, params: SceneParams) -> np.ndarray:
+def _drop_flat(labels: np.ndarray, heights: np.ndarray, valid: np.ndarray,
+               params: SceneParams) -> np.ndarray:
+    """``labels`` without the instances that rise less than ``min_prominence_m`` above
+    the cells around them (``prominence_ring_cells`` wide, valid, on no instance): a
+    bin floor that sags or ridges past the height band's floor, not an object. The
+    others keep their order, renumbered 0..K-1."""
+    num = int(labels.max()) + 1 if labels.size else 0
+    if num == 0:
+        return labels
+    keep = np.ones(num, dtype=bool)
+    free = valid & (labels < 0)
+    reach = params.prominence_ring_cells
+    h, w = labels.shape
+    for k, box in enumerate(ndimage.find_objects(labels + 1)[:num]):
+        if box is None:
+            continue
+        rows = slice(max(0, box[0].start - reach), min(h, box[0].stop + reach))
+        cols = slice(max(0, box[1].start - reach), min(w, box[1].stop + reach))
+        mine = labels[rows, cols] == k
+        ring = ndimage.binary_dilation(mine, iterations=reach) & free[rows, cols]
+        if ring.any():
+            top = float(np.max(heights[rows, cols][mine]))
+            keep[k] = top - float(np.median(heights[rows, cols][ring])) >= params.min_prominence_m
+    if keep.all():
+        return labels
+    new_id = np.where(keep, np.cumsum(keep) - 1, -1)
+    return np.where(labels >= 0, new_id[np.maximum(labels, 0)], -1)
+
+
+def _cut_by_border(grid: _Grid, above: np.ndarray, steep: np.ndarray, labels: np.ndarray,
+                   border: np.ndarray, num: int, params: SceneParams) -> np.ndarray:
     """(num,) bool: instances that are part of something the image border cuts.
 
     ``above`` (h, w) marks every cell above the support, before the wall, extent and
     height limits: a thing reaching out of the image (a robot's own hardware
     at the bottom of the view, say) is cut even where the limits trimmed the part of it
     that touches the border. Cells of ``above`` are linked to neighbours closer than
-    ``cut_link_m``; an instance is cut when its cells' component reaches ``border``."""
+    ``cut_link_m``, except through steep cells (``steep``: a bin's walls, which would join
+    everything in the bin to the rim the border cuts); an instance is cut when its
+    cells' component reaches ``border``."""
+    above = above & ~steep
     h, w = above.shape
     ids = np.arange(h * w).reshape(h, w)
     rows, cols = [], []
@@ -743,6 +779,8 @@ def build_scene(cloud: Cloud, params: SceneParams | None = None) -> Scene:
         above = roi.copy()
         extent = None
     grid_labels = _components(grid, roi, params, focal)
+    if support is not None:
+        grid_labels = _drop_flat(grid_labels, heights, grid.valid, params)
     num = int(grid_labels.max()) + 1 if grid_labels.size else 0
 
     # Per instance: centre of mass, extent, border, holes.
@@ -772,7 +810,9 @@ def build_scene(cloud: Cloud, params: SceneParams | None = None) -> Scene:
     band = max(1, int(math.ceil(params.border_band_fraction * max(h, w))))
     border = np.zeros((h, w), dtype=bool)
     border[:band, :] = border[-band:, :] = border[:, :band] = border[:, -band:] = True
-    cut = _cut_by_border(grid, above, grid_labels, border, num, params)
+    steep = grid.normal_ok & (np.abs(np.einsum("hwi,i->hw", grid.normals, up))
+                              < math.cos(math.radians(params.wall_min_tilt_deg)))
+    cut = _cut_by_border(grid, above, steep, grid_labels, border, num, params)
     cells = np.bincount(lab_flat[on], minlength=num)
     hole_next = np.zeros((h, w), dtype=bool)
     inval = ~grid.valid
