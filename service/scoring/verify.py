@@ -71,6 +71,9 @@ class VerifyParams:
     coarse_window_samples: int = 16
     fine_tries: int = 2
     prior_weight: float = 0.3
+    #: Leave candidates of zero verified quality out of the answer when another one
+    #: verifies (they stay when none does: the answer then warns of low confidence).
+    drop_unverified: bool = True
     quality_floor: float = 0.01
     suction: SuctionModelParams = field(default_factory=SuctionModelParams)
 
@@ -446,6 +449,12 @@ def verify_candidates(
     # A floor under the quality keeps the prior's order where nothing verifies (a real
     # frame full of holes, where every ring has a gap): the score stays near zero.
     scores = np.maximum(quality, params.quality_floor) ** (1.0 - w) * prior ** w
+    keep = quality > 0
+    if params.drop_unverified and keep.any() and not keep.all():
+        # Some candidate verifies: those that do not (no seal, a hopeless wrench, the cup
+        # body hitting the scene) are not worth a try after it.
+        best, rows, instance = best[keep], rows[keep], instance[keep]
+        quality, scores, prior = quality[keep], scores[keep], prior[keep]
     return VerifiedCandidates(
         positions_cam_m=pts[idx][best],
         normals_cam=normals[best],

@@ -118,3 +118,30 @@ def test_the_coarse_pass_keeps_each_candidates_own_point_and_changes_little() ->
     # of all its tries scored that way.
     assert np.all(two_pass.quality <= fine.quality + 1e-9)
     assert np.median(np.abs(two_pass.scores - fine.scores)) < 0.05
+
+
+def test_candidates_that_do_not_verify_are_left_out_when_another_does() -> None:
+    from dataclasses import replace
+
+    # Beside the box, an 8 mm thin fin: no cup seals on its top, within reach or not.
+    fin = Box(center_m=(0.12, 0.0, 0.025), size_m=(0.008, 0.08, 0.05))
+    depth = render_depth(Scene(boxes=(BOX, fin)), INTR, T_BASE_CAM)
+    cloud = preprocess(depth, INTR, T_BASE_CAM, ANALYTIC_PREPROCESS)
+    scene = build_scene(cloud)
+    on_fin = np.abs(cloud.points_base_m[:, 0] - 0.12) < 0.004
+    fin_row = np.flatnonzero(on_fin & (scene.instance_labels >= 0))[0]
+    top = np.flatnonzero((np.abs(cloud.points_base_m[:, 2] - TOP_Z) < 0.002)
+                         & (np.abs(cloud.points_base_m[:, 0]) < 0.03))
+    box_row = top[np.argmin(np.linalg.norm(cloud.points_base_m[top, :2], axis=1))]
+    rows, prior = np.array([fin_row, box_row]), np.array([0.95, 0.6])
+    params = replace(VerifyParams(), centre_proposals=0)
+    everything = verify_candidates(cloud, scene, rows, prior, None, 0.01,
+                                   replace(params, drop_unverified=False))
+    assert len(everything) == 2
+    assert everything.quality[everything.source_rows == fin_row][0] == 0.0
+    out = verify_candidates(cloud, scene, rows, prior, None, 0.01, params)
+    assert list(out.source_rows) == [box_row] and out.quality[0] > 0.5
+    # With nothing that verifies, the candidates stay (the answer warns instead).
+    alone = verify_candidates(cloud, scene, np.array([fin_row]), np.array([0.95]), None,
+                              0.01, params)
+    assert len(alone) == 1 and alone.quality[0] == 0.0
