@@ -158,6 +158,22 @@ def _pixel_rays_cached(intrinsics: CameraIntrinsics) -> np.ndarray:
     return rays
 
 
+@lru_cache(maxsize=_RAY_CACHE_SIZE)
+def _ray_planes_cached(intrinsics: CameraIntrinsics, stride: int) -> tuple[np.ndarray, np.ndarray]:
+    rays = pixel_rays(intrinsics)[::stride, ::stride]
+    planes = (np.ascontiguousarray(rays[..., 0]).reshape(-1),
+              np.ascontiguousarray(rays[..., 1]).reshape(-1))
+    for plane in planes:
+        plane.setflags(write=False)
+    return planes
+
+
+def ray_planes(intrinsics: CameraIntrinsics, stride: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """The x and y of ``pixel_rays`` at every ``stride``-th pixel, each a contiguous,
+    read-only, flattened float32 array (z is 1). Cached per intrinsics and stride."""
+    return _ray_planes_cached(intrinsics, int(stride))
+
+
 def pixel_rays(intrinsics: CameraIntrinsics) -> np.ndarray:
     """Rays through every pixel centre, scaled to z = 1, camera frame.
 

@@ -263,7 +263,7 @@ def grid_stride(width: int, params: SceneParams) -> int:
 def _grid(cloud: Cloud, params: SceneParams) -> _Grid:
     assert cloud.depth_m is not None and cloud.intrinsics is not None
     s = grid_stride(cloud.intrinsics.width, params)
-    depth = np.asarray(cloud.depth_m, dtype=np.float64)[::s, ::s]
+    depth = np.asarray(cloud.depth_m)[::s, ::s].astype(np.float64)
     valid = (np.asarray(cloud.valid_mask)[::s, ::s] if cloud.valid_mask is not None
              else np.isfinite(depth) & (depth > 0))
     z = np.where(valid, depth, np.nan)
@@ -281,7 +281,7 @@ def _grid(cloud: Cloud, params: SceneParams) -> _Grid:
     ok &= norm > 0
     normals = np.where(ok[..., None], normals / np.where(norm > 0, norm, 1.0)[..., None], 0.0)
     flip = np.einsum("hwi,hwi->hw", normals, np.nan_to_num(points)) > 0
-    normals[flip] *= -1
+    normals *= np.where(flip, -1.0, 1.0)[..., None]
     return _Grid(points, valid, normals, ok, s)
 
 
@@ -466,15 +466,18 @@ def _components(grid: _Grid, roi: np.ndarray, params: SceneParams, focal: float)
         for axis in (0, 1):
             a = (slice(None), slice(None, -k)) if axis else (slice(None, -k), slice(None))
             b = (slice(None), slice(k, None)) if axis else (slice(k, None), slice(None))
-            gap = np.ones(roi[a].shape, dtype=bool)
+            pair = roi[a] & roi[b]
             for j in range(1, k):
                 m = (slice(None), slice(j, j - k)) if axis else (slice(j, j - k), slice(None))
-                gap &= hole[m]
+                pair &= hole[m]
+            # Distances only for the few pairs with a hole between them.
+            ia, ib = ids[a][pair], ids[b][pair]
+            pa, pb = grid.points.reshape(-1, 3)[ia], grid.points.reshape(-1, 3)[ib]
             with np.errstate(invalid="ignore"):
-                dist = _distance(grid.points[b], grid.points[a])
-                bridge = roi[a] & roi[b] & gap & (dist <= k * np.minimum(link[a], link[b]))
-            rows.append(ids[a][bridge])
-            cols.append(ids[b][bridge])
+                near = _distance(pb, pa) <= k * np.minimum(link.reshape(-1)[ia],
+                                                           link.reshape(-1)[ib])
+            rows.append(ia[near])
+            cols.append(ib[near])
     r, c = np.concatenate(rows), np.concatenate(cols)
     graph = coo_matrix((np.ones(len(r), dtype=np.int8), (r, c)), shape=(h * w, h * w))
     _, labels = connected_components(graph, directed=False)
@@ -874,5 +877,5 @@ def build_scene(cloud: Cloud, params: SceneParams | None = None) -> Scene:
                                stride=grid.stride, window_samples=OBSTACLE_WINDOW_SAMPLES),
         warnings=tuple(warnings),
         surface=DepthSurface(_observed_surface(cloud, grid_labels, grid.stride, params),
-                             cloud.intrinsics),
+                             cloud.intrinsics, nan_invalid=True),
     )

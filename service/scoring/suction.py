@@ -41,7 +41,7 @@ from typing import Protocol
 import numpy as np
 from scipy.spatial import cKDTree
 
-from service.geometry.camera import CameraIntrinsics, pixel_rays, project
+from service.geometry.camera import CameraIntrinsics, pixel_rays, project, ray_planes
 from service.types import DEFAULT_CUP_RADIUS_M
 
 
@@ -157,7 +157,8 @@ class DepthSurface:
     With ``stride`` s > 1 the surface is every s-th reading along rows and columns (a
     grid such as the scene model's): the same queries over far fewer samples.
     ``window_samples`` bounds the gathered window's half-width in samples; wider
-    windows are strided.
+    windows are strided. ``nan_invalid``: ``depth_m`` is float32 with NaN wherever
+    there is no reading (and no ``valid_mask``), used as it is without a copy.
     """
 
     def __init__(
@@ -168,14 +169,20 @@ class DepthSurface:
         *,
         stride: int = 1,
         window_samples: int = DEPTH_WINDOW_SAMPLES,
+        nan_invalid: bool = False,
     ) -> None:
-        depth = np.asarray(depth_m, dtype=np.float32)[::stride, ::stride]
-        if valid_mask is None:
-            with np.errstate(invalid="ignore"):
-                valid_mask = np.isfinite(depth) & (depth > 0)
+        depth = np.asarray(depth_m)[::stride, ::stride]
+        if nan_invalid and valid_mask is None and depth.dtype == np.float32:
+            # The caller's depth already holds NaN wherever there is no reading.
+            self.depth_m = np.ascontiguousarray(depth)
         else:
-            valid_mask = np.asarray(valid_mask)[::stride, ::stride]
-        self.depth_m = np.where(valid_mask, depth, np.nan).astype(np.float32)
+            depth = depth.astype(np.float32, copy=False)
+            if valid_mask is None:
+                with np.errstate(invalid="ignore"):
+                    valid_mask = np.isfinite(depth) & (depth > 0)
+            else:
+                valid_mask = np.asarray(valid_mask)[::stride, ::stride]
+            self.depth_m = np.where(valid_mask, depth, np.nan).astype(np.float32)
         self.intrinsics = intrinsics
         self.stride = int(stride)
         self.window_samples = int(window_samples)
@@ -184,8 +191,7 @@ class DepthSurface:
         self._offsets = _window_offsets(self.window_samples)
         self._depth_flat = self.depth_m.reshape(-1)
         # The rays' x and y, each contiguous (z is 1): gathered per window pixel.
-        self._rays_x = np.ascontiguousarray(self.rays[..., 0]).reshape(-1)
-        self._rays_y = np.ascontiguousarray(self.rays[..., 1]).reshape(-1)
+        self._rays_x, self._rays_y = ray_planes(intrinsics, stride)
 
     def with_window(self, window_samples: int) -> DepthSurface:
         """The same surface (shared arrays) gathered with another window bound: a
