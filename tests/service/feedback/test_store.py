@@ -186,3 +186,41 @@ def test_a_database_that_cannot_be_reached_is_unavailable(tmp_path):
     assert store.last_error
     with pytest.raises(ServiceUnavailableError, match="not migrated"):
         store.stats(StatsFilter())
+
+
+def test_a_full_sqlite_database_is_unavailable_and_recovers(tmp_path):
+    """SQLite's "database or disk is full" (here a page cap, as a full disk gives it)
+    answers 503 with Retry-After; nothing already committed is lost."""
+    from sqlalchemy import event
+
+    url = f"sqlite:///{(tmp_path / 'db.sqlite3').as_posix()}"
+    engine = make_engine(url, timeout_s=1.0)
+    store = FeedbackStore(engine, retry_after_s=2)
+    assert store.migrate()
+    store.record_answers([answer_row("kept")])
+    assert store.add_feedback(entry("kept"), T0).created
+    cap = {"pages": 0}
+
+    @event.listens_for(engine, "connect")
+    def _cap(dbapi_connection, _record):  # every new connection gets the cap
+        if cap["pages"]:
+            dbapi_connection.execute(f"PRAGMA max_page_count = {cap['pages']}")
+
+    with engine.connect() as connection:
+        pages = connection.exec_driver_sql("PRAGMA page_count").scalar()
+    cap["pages"] = int(pages)
+    engine.dispose()  # reconnect with the cap
+    big = [answer_row(f"r{i}", grasps=200) for i in range(50)]
+    with pytest.raises(ServiceUnavailableError) as caught:
+        store.record_answers(big)
+    assert caught.value.code == "database_unavailable"
+    assert caught.value.retry_after_s == 2
+    assert "full" in str(caught.value)
+    # Reads still answer, and what was committed before is there.
+    answer, feedback = store.get_answer("kept")
+    assert answer["request_id"] == "kept" and len(feedback) == 1
+    # Space again (the cap lifted): writes go through.
+    cap["pages"] = 0
+    engine.dispose()
+    assert store.record_answers(big[:2]) == 2
+    store.close()
