@@ -117,10 +117,6 @@ class SceneParams:
     wall_min_span_m: float = 0.15
     wall_distance_m: float = 0.012
     max_walls: int = 4
-    #: A wall has at most this share of the support's inliers behind it (a box's side
-    #: face has the table behind it too; a bin's wall only what its plane cuts off of a
-    #: neighbouring bin's floor).
-    wall_max_support_behind: float = 0.10
     wall_ransac_iterations: int = 128
     #: Neighbours whose normals are unknown (next to a hole or an edge) are linked only
     #: when closer than this many grid spacings.
@@ -424,7 +420,7 @@ def _walls(
                 and np.ptp(along) >= params.wall_min_span_m
                 and abs(float(normal @ basis[2])) <= max_cos
                 and np.mean(support_points @ normal + offset < -params.wall_distance_m)
-                <= params.wall_max_support_behind):
+                <= params.support_max_below_fraction):
             walls.append((normal, float(offset)))
         # Either way these points are not tried again.
         active &= ~inl
