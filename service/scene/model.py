@@ -307,10 +307,13 @@ def _find_support(
     # Toward the camera at the origin: n . 0 + d > 0.
     sign = np.where(offsets < 0, -1.0, 1.0)
     normals, offsets = normals * sign[:, None], offsets * sign
-    dist = sub @ normals.T + offsets
+    # Hypotheses are scored in float32 (a tenth of a micrometre at a metre; the winner
+    # is refitted in float64 below).
+    dist = (sub.astype(np.float32) @ normals.T.astype(np.float32)
+            + offsets.astype(np.float32))
     tau = params.support_distance_m
-    counts = (np.abs(dist) <= tau).sum(axis=0)
-    below = (dist < -3.0 * tau).mean(axis=0)
+    counts = np.count_nonzero(np.abs(dist) <= tau, axis=0)
+    below = np.count_nonzero(dist < -3.0 * tau, axis=0) / len(sub)
     max_below = (params.support_max_below_fraction if up_cam is None
                  else params.support_max_below_fraction_up_known)
     eligible = (below <= max_below) & (
@@ -843,8 +846,11 @@ def build_scene(cloud: Cloud, params: SceneParams | None = None) -> Scene:
         row_roi = np.ones(len(pts), dtype=bool)
     probe = Scene(up, source, support, row_height, row_roi, np.zeros(0, np.int64), (),
                   grid_labels, grid.stride, None, ())
-    row_labels = probe.instance_at_pixels(cloud.pixels_uv) if len(pts) else np.zeros(0, np.int64)
-    row_labels = np.where(row_roi, row_labels, -1)
+    # Instances only for the rows in the region of interest (the others are on none).
+    row_labels = np.full(len(pts), -1, dtype=np.int64)
+    in_roi = np.flatnonzero(row_roi)
+    if len(in_roi):
+        row_labels[in_roi] = probe.instance_at_pixels(cloud.pixels_uv[in_roi])
     rows_sorted = np.argsort(row_labels, kind="stable")
     bounds = np.searchsorted(row_labels[rows_sorted], np.arange(num + 1))
     instances = []
