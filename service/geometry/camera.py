@@ -221,8 +221,7 @@ def backproject(
     if mask is not None:
         valid &= np.asarray(mask, dtype=bool)[::k, ::k]
     flat = np.flatnonzero(valid)
-    z = sub.reshape(-1)[flat] if k == 1 else sub[valid]
-    z = z.astype(np.float32, copy=False)
+    z = sub[valid].astype(np.float32, copy=False)
     u = (flat % sub.shape[1]) * k
     v = (flat // sub.shape[1]) * k
     rays = pixel_rays(intrinsics)

@@ -215,16 +215,20 @@ def preprocess(
     timings["backproject"] = _elapsed_ms(start)
 
     start = time.perf_counter()
+    points_base = None
     if workspace is not None:
         lo, hi = (np.asarray(b, dtype=np.float64).reshape(3) for b in workspace)
         if np.any(lo >= hi):
             raise InvalidFieldError("min must be below max on every axis", field="workspace")
-        inside = box_mask(transform_points(T, points_cam), lo, hi)
+        points_base = transform_points(T, points_cam)
+        inside = box_mask(points_base, lo, hi)
         points_cam, pixels_uv = points_cam[inside], pixels_uv[inside]
+        points_base = points_base[inside]
     keep = voxel_downsample(points_cam, params.voxel_size_m)
     points_cam, pixels_uv = points_cam[keep], pixels_uv[keep]
-    # Into the base frame after the downsampling: the same values, for a fifth of the points.
-    points_base = transform_points(T, points_cam)
+    # Without a workspace, into the base frame after the downsampling: the same values,
+    # for a fifth of the points.
+    points_base = transform_points(T, points_cam) if points_base is None else points_base[keep]
     if params.outlier_method == "statistical":
         inlier = statistical_outlier_mask(
             points_cam, params.outlier_num_neighbors, params.outlier_std_ratio

@@ -85,11 +85,6 @@ class AnalyticParams:
     #: Quality below this is not returned. Zero-quality candidates stay by default:
     #: verification may move them to a point that seals (an edge 5 mm away, say).
     min_quality: float = 0.0
-    #: Candidates are scored with footprints gathered from windows of at most this
-    #: half-width in samples (``DepthSurface``; 16 is its default): smaller is cheaper
-    #: and coarser, and verification rescoring the best on every pixel. At 8 it halved
-    #: the policy's time and cost 5 % of single held-out objects' top-1.
-    window_samples: int = 16
     suction: SuctionModelParams = field(default_factory=SuctionModelParams)
 
 
@@ -160,8 +155,8 @@ class AnalyticPolicy:
         n = min(p.num_candidates, len(pool))
         picks = pool[farthest_point_sampling(cloud.points_cam_m[pool], n)]
         contacts = cloud.points_cam_m[picks].astype(np.float64)
-        surface = (scene.surface or DepthSurface(cloud.depth_m, cloud.intrinsics,
-                                                 cloud.valid_mask)).with_window(p.window_samples)
+        surface = scene.surface or DepthSurface(cloud.depth_m, cloud.intrinsics,
+                                                cloud.valid_mask)
         normals, scores = score_observed(
             surface, scene.obstacles, scene, contacts,
             scene.instance_labels[picks], cup_radius_m, p.suction, collision="positive",

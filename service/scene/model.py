@@ -645,8 +645,7 @@ def smoothed_depth(depth_m: np.ndarray, valid: np.ndarray | None, radius_px: int
     (None: no filling) that agree in the same way gets their mean: a sensor whose
     depth is registered into a larger image (every other row empty) or a few dropouts
     leave a surface the cup's ring can be read on, while a hole at an edge, where the
-    readings disagree,
-    stays a hole. NaN where no reading remains."""
+    readings disagree, stays a hole. NaN where no reading remains."""
     depth = np.asarray(depth_m, dtype=np.float32)
     ok = valid if valid is not None else np.isfinite(depth) & (depth > 0)
     if radius_px <= 0:

@@ -33,7 +33,6 @@ as stated: 1 mm band, every bin needs a point.
 
 from __future__ import annotations
 
-import copy
 import math
 from dataclasses import dataclass
 from typing import Protocol
@@ -193,15 +192,6 @@ class DepthSurface:
         # The rays' x and y, each contiguous (z is 1): gathered per window pixel.
         self._rays_x, self._rays_y = ray_planes(intrinsics, stride)
 
-    def with_window(self, window_samples: int) -> DepthSurface:
-        """The same surface (shared arrays) gathered with another window bound: a
-        smaller one reads wide footprints every other pixel or sparser, for a coarse,
-        cheaper pass."""
-        other = copy.copy(self)
-        other.window_samples = int(window_samples)
-        other._offsets = _window_offsets(other.window_samples)
-        return other
-
     def _half_windows(self, centres: np.ndarray, radius_m: float) -> np.ndarray:
         z = np.maximum(centres[:, 2] - radius_m, 1e-3)
         return np.ceil(radius_m * self._focal / z)
@@ -343,6 +333,12 @@ def _fill_ring_gaps(heights: np.ndarray, max_gap: np.ndarray) -> tuple[np.ndarra
     return filled, ok
 
 
+def seal_spacing_radius(cup_radius_m: float, params: SuctionModelParams) -> float:
+    """The radius ``seal_scores`` asks a surface's sample spacing at: the ring's reach
+    within the height window."""
+    return math.hypot(cup_radius_m + params.ring_band_m, params.seal_height_window * cup_radius_m)
+
+
 def seal_scores(
     surface: Surface,
     contacts_m: np.ndarray,
@@ -362,7 +358,7 @@ def seal_scores(
     r = float(cup_radius_m)
     bins = params.num_bins
     height_window = params.seal_height_window * r
-    spacing = surface.sample_spacing_m(contacts, math.hypot(r + params.ring_band_m, height_window))
+    spacing = surface.sample_spacing_m(contacts, seal_spacing_radius(r, params))
     bin_arc = 2 * math.pi * r / bins
     if spacing is None:
         band = np.full(num, params.ring_band_m)

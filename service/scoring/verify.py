@@ -9,8 +9,7 @@ probability, or the analytic quality). For the best ``num_verified`` of them thi
    full-resolution depth image);
 3. scores every try on the observed surface: seal on the depth image, approach from a
    plane fitted over the cup's footprint, wrench about the instance's estimated centre
-   of mass (optionally first with wide footprints read sparser, then, for each
-   candidate's best ``fine_tries`` and the candidate itself, on every pixel);
+   of mass;
 4. keeps, per candidate, the try of highest quality (seal * wrench, zero where the cup
    body collides with the observed scene: checked best try first, so only the tries
    that could win are checked), and scores it
@@ -41,6 +40,7 @@ from service.scoring.suction import (
     Surface,
     collision_mask,
     seal_scores,
+    seal_spacing_radius,
     suction_frames,
     wrench_scores,
 )
@@ -61,15 +61,6 @@ class VerifyParams:
     centre_proposals: int = 6
     refine_radius_m: float = 0.015
     ring_points: int = 6
-    #: With ``coarse_window_samples`` below the surface's own window bound (16), every
-    #: try is first scored with footprints gathered from windows of at most that
-    #: half-width in samples (strided beyond: at 0.6 m a 1 cm cup spans about 16 pixels
-    #: of a 615-pixel focal length, read every other pixel at 8), and only the
-    #: ``fine_tries`` best of each candidate and the candidate itself are scored on
-    #: every pixel. Off by default: at 8 it saved about 6 ms of 2-core CPU per request
-    #: and cost one or two held-out scenes in 60 (docs/PERFORMANCE.md).
-    coarse_window_samples: int = 16
-    fine_tries: int = 2
     prior_weight: float = 0.3
     #: Leave candidates of zero verified quality out of the answer when another one
     #: verifies (they stay when none does: the answer then warns of low confidence).
@@ -115,6 +106,7 @@ class GatheredSurface:
         self.surface = surface
         self.centres_m = np.asarray(centres_m, dtype=np.float64)
         self.radius_m = radius_m
+        self._spacings: dict[float, np.ndarray | None] = {}
         if isinstance(surface, DepthSurface):
             self.owner, self.points, self._dist_sq = surface.gather(self.centres_m, radius_m)
         else:
@@ -132,21 +124,38 @@ class GatheredSurface:
         keep = self._dist_sq <= radius_m * radius_m
         return self.owner[keep], self.points[keep]
 
+    @classmethod
+    def for_seal(cls, surface: Surface, contacts_m: np.ndarray, cup_radius_m: float,
+                 params: SuctionModelParams) -> GatheredSurface:
+        """The gather ``seal_scores`` and ``footprint_normals`` need at these contacts;
+        the sample spacing the seal reads is computed once, here."""
+        contacts = np.asarray(contacts_m, dtype=np.float64)
+        spacing_radius = seal_spacing_radius(cup_radius_m, params)
+        spacing = surface.sample_spacing_m(contacts, spacing_radius)
+        gathered = cls(surface, contacts, _seal_radius(spacing, cup_radius_m, params))
+        gathered._spacings[spacing_radius] = spacing
+        return gathered
+
     def sample_spacing_m(self, centres_m: np.ndarray, radius_m: float) -> np.ndarray | None:
+        if radius_m in self._spacings and np.array_equal(centres_m, self.centres_m):
+            return self._spacings[radius_m]
         return self.surface.sample_spacing_m(centres_m, radius_m)
+
+
+def _seal_radius(spacing: np.ndarray | None, cup_radius_m: float,
+                 params: SuctionModelParams) -> float:
+    band = params.ring_band_m
+    if spacing is not None and len(spacing):
+        band = max(band, params.spacing_band_factor * float(np.max(spacing)))
+    return math.hypot(cup_radius_m + band, params.seal_height_window * cup_radius_m)
 
 
 def seal_query_radius(
     surface: Surface, contacts_m: np.ndarray, cup_radius_m: float, params: SuctionModelParams
 ) -> float:
     """The largest radius ``seal_scores`` will query ``surface`` with at these contacts."""
-    window = params.seal_height_window * cup_radius_m
-    spacing = surface.sample_spacing_m(contacts_m, math.hypot(cup_radius_m + params.ring_band_m,
-                                                              window))
-    band = params.ring_band_m
-    if spacing is not None and len(spacing):
-        band = max(band, params.spacing_band_factor * float(np.max(spacing)))
-    return math.hypot(cup_radius_m + band, window)
+    spacing = surface.sample_spacing_m(contacts_m, seal_spacing_radius(cup_radius_m, params))
+    return _seal_radius(spacing, cup_radius_m, params)
 
 
 def footprint_normals(
@@ -213,8 +222,7 @@ def score_observed(
     cup hits, and the collision is reported as 0); "none", nowhere (the caller checks
     the contacts it keeps with ``collision_mask``)."""
     contacts = np.asarray(contacts_cam_m, dtype=np.float64).reshape(-1, 3)
-    gathered = GatheredSurface(
-        surface, contacts, seal_query_radius(surface, contacts, cup_radius_m, params))
+    gathered = GatheredSurface.for_seal(surface, contacts, cup_radius_m, params)
     normals = footprint_normals(gathered, contacts, cup_radius_m)
     approaches = -normals
     if approaches_cam is not None:
@@ -426,17 +434,6 @@ def verify_candidates(
         ok &= ~excluded_mask(transform_points(cloud.T_base_cam, pts), exclude)
         ok[::tries] = True  # the candidates themselves are outside already
     idx = np.flatnonzero(ok)
-    if params.coarse_window_samples < surface.window_samples:
-        # Coarse pass over every try, wide footprints read sparser; only each
-        # candidate's best few and the candidate itself go on to the full reading.
-        _, rough = score_observed(surface.with_window(params.coarse_window_samples), None,
-                                  scene, pts[idx], instance[owner[idx]], cup_radius_m,
-                                  params.suction, collision="none")
-        order = np.lexsort((idx, -rough.quality, owner[idx]))
-        start = np.searchsorted(owner[idx][order], owner[idx][order])
-        rank = np.empty(len(idx), dtype=np.int64)
-        rank[order] = np.arange(len(idx)) - start
-        idx = idx[(rank < params.fine_tries) | (idx % tries == 0)]
     normals, sc = score_observed(surface, None, scene, pts[idx], instance[owner[idx]],
                                  cup_radius_m, params.suction, collision="none")
     # Best try per candidate: highest quality, the earliest (the candidate itself) on

@@ -103,23 +103,6 @@ def test_collisions_checked_best_first_choose_as_checking_every_try() -> None:
     np.testing.assert_array_equal(hits[best] > 0, every[best])
 
 
-def test_the_coarse_pass_keeps_each_candidates_own_point_and_changes_little() -> None:
-    from dataclasses import replace
-
-    cloud, scene = _cloud_and_scene()
-    on = np.flatnonzero(scene.instance_labels >= 0)
-    rows = on[:: max(1, len(on) // 10)][:10]
-    prior = np.linspace(0.9, 0.5, len(rows))
-    fine = verify_candidates(cloud, scene, rows, prior, None, 0.01,
-                             replace(VerifyParams(), coarse_window_samples=10**6))
-    two_pass = verify_candidates(cloud, scene, rows, prior, None, 0.01, VerifyParams())
-    np.testing.assert_array_equal(fine.source_rows, two_pass.source_rows)
-    # Each candidate ends on a try scored on every pixel: at most as good as the best
-    # of all its tries scored that way.
-    assert np.all(two_pass.quality <= fine.quality + 1e-9)
-    assert np.median(np.abs(two_pass.scores - fine.scores)) < 0.05
-
-
 def test_candidates_that_do_not_verify_are_left_out_when_another_does() -> None:
     from dataclasses import replace
 
