@@ -1,18 +1,19 @@
 # Fine-tune the served network on the robot's own picks: scenes written by
 # `suction-grasp feedback export` (recorded frames, labelled only near the tried grasps)
 # mixed with synthetic scenes of the same preprocessing, starting from the bundled
-# model's checkpoint. The recipe is the bundled model's (its manifest's
+# model. The recipe is the bundled model's (its manifest's
 # training_config): the selection network of default.yaml with the joint fine-tune's
 # loss weights, at a lower learning rate and a short schedule.
 #
 #   suction-grasp train --config configs/finetune_feedback.yaml --data SYNTH \
-#       --feedback-data FEEDBACK [--set init_from=CHECKPOINT]
+#       --feedback-data FEEDBACK [--set init_from=BUNDLE_OR_CHECKPOINT]
 base: default.yaml
 name: graspnet-feedback-ft
 output_dir: runs/feedback-ft
-# The checkpoint the bundled model was exported from (manifest: training.checkpoint of
-# the run in training_config.output_dir); point it at your served model's checkpoint.
-init_from: runs/selection-joint-ft/best.pt
+# The bundled model itself: a bundle directory is rebuilt into a network from its graph
+# (model_export.import_bundle; `suction-grasp import` writes the same as a checkpoint).
+# Point it at the bundle you serve, or at a training checkpoint of the same network.
+init_from: service/models/default
 single_point: {enabled: false}
 loss:
   positive_class_weight: 4.0

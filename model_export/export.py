@@ -733,6 +733,20 @@ def _first_existing(directory: Path, names: Sequence[str]) -> Path | None:
     return None
 
 
+def network_config(cfg: Any, candidates: str) -> Any:
+    """The config of the network a bundle exports from run config ``cfg``: the run's own,
+    or for ``candidates="classifier"`` the same without its sampler (the graph's M
+    candidates are then the M best-scored points)."""
+    if candidates == "classifier":
+        return cfg.model_copy(update={
+            "sampler": "none",
+            "loss": cfg.loss.model_copy(update={"top_m": cfg.num_samples}),
+        })
+    if candidates == "sampler":
+        return cfg
+    raise ExportError(f"candidates must be one of {CANDIDATE_SOURCES}, got {candidates!r}")
+
+
 def load_checkpoint_network(checkpoint_path: Path, candidates: str = "sampler"
                             ) -> tuple[torch.nn.Module, Any, dict[str, Any]]:
     """``(GraspNet in eval mode, TrainConfig, raw checkpoint dict)`` from a training checkpoint.
@@ -755,16 +769,9 @@ def load_checkpoint_network(checkpoint_path: Path, candidates: str = "sampler"
     config = checkpoint["config"]
     cfg = config if isinstance(config, TrainConfig) else TrainConfig.from_dict(config)
     state = _network_state(checkpoint)
+    net_cfg = network_config(cfg, candidates)
     if candidates == "classifier":
-        net_cfg = cfg.model_copy(update={
-            "sampler": "none",
-            "loss": cfg.loss.model_copy(update={"top_m": cfg.num_samples}),
-        })
         state = {k: v for k, v in state.items() if not k.startswith(SAMPLER_PREFIX)}
-    elif candidates == "sampler":
-        net_cfg = cfg
-    else:
-        raise ExportError(f"candidates must be one of {CANDIDATE_SOURCES}, got {candidates!r}")
     net = GraspNet.from_config(net_cfg)
     missing, unexpected = net.load_state_dict(state, strict=False)
     if missing or unexpected:

@@ -147,17 +147,58 @@ def save_checkpoint(path: Path, module: GraspTrainModule, optimizer, scheduler, 
     os.replace(tmp, path)
 
 
-def initialise_from(module: GraspTrainModule, path: str | Path) -> int:
+def _bundle_state(path: str | Path, cfg: TrainConfig) -> dict[str, torch.Tensor]:
+    """The network of model bundle ``path`` as a train-module state dict, its folded norms
+    calibrated on the run's own training scenes (``model_export.import_bundle``)."""
+    from model_export.export import ExportError, scenes_from_records
+    from model_export.import_bundle import (
+        DEFAULT_CALIBRATION_SCENES,
+        checkpoint_payload,
+        import_bundle,
+    )
+
+    # The main root's scenes (synthetic), not the extra roots' recorded frames.
+    source = open_source(cfg, cfg.data.train_split,
+                         root=cfg.data.root if cfg.data.kind == "shards" else None)
+    scenes = scenes_from_records((source[i] for i in range(len(source))),
+                                 cfg.backbone.num_points, DEFAULT_CALIBRATION_SCENES)
+    try:
+        result = import_bundle(path, scenes)
+    except ExportError as exc:
+        raise ValueError(f"init_from {path}: {exc}") from exc
+    state: dict[str, torch.Tensor] = checkpoint_payload(result)["model"]
+    return state
+
+
+def initialise_from(module: GraspTrainModule, path: str | Path, cfg: TrainConfig | None = None
+                    ) -> int:
     """Copy into ``module`` every tensor of checkpoint ``path`` whose name and shape
     match (``TrainConfig.init_from``); returns how many were copied.
 
+    ``path`` may also be a model bundle directory: its network is rebuilt from the graph
+    (``model_export.import_bundle``, calibrated on ``cfg``'s training scenes) and must be
+    the run's network, tensor for tensor.
+
     Raises:
         ValueError: a part the run freezes would not be wholly copied, so it would stay
-            frozen at random weights.
+            frozen at random weights; or a bundle's network is not the run's.
     """
-    saved = torch.load(path, map_location="cpu", weights_only=False)["model"]
+    from model_export.import_bundle import NET_PREFIX, is_bundle
+
+    if is_bundle(path):
+        if cfg is None:
+            raise ValueError(f"init_from {path}: a model bundle needs the run's config")
+        saved = _bundle_state(path, cfg)
+    else:
+        saved = torch.load(path, map_location="cpu", weights_only=False)["model"]
     own = module.state_dict()
     matching = {k: v for k, v in saved.items() if k in own and own[k].shape == v.shape}
+    if is_bundle(path):
+        differ = [k for k in own if k.startswith(NET_PREFIX) and k not in matching]
+        if differ:
+            raise ValueError(f"init_from {path}: the run's network differs from the bundle's "
+                             f"(its manifest's training_config), e.g. at {differ[0]} "
+                             f"({len(differ)} tensors)")
     for part in module.frozen:
         prefix = f"net.{part}."
         missing = [k for k in own if k.startswith(prefix) and k not in matching]
@@ -242,7 +283,7 @@ def train(cfg: TrainConfig, resume: str | Path | None = None,
     if resume == "auto":
         resume = out_dir / LAST_CHECKPOINT if (out_dir / LAST_CHECKPOINT).is_file() else None
     if resume is None and cfg.init_from is not None:
-        copied = initialise_from(module, cfg.init_from)
+        copied = initialise_from(module, cfg.init_from, cfg)
         if is_main:
             logger.info("started %d tensors from %s", copied, cfg.init_from)
     optimizer = build_optimizer([p for p in module.parameters() if p.requires_grad], cfg.optim)
