@@ -2,27 +2,25 @@
 fine-tune, and the success rate before and after.
 
 1. ``suction-grasp synth``: a small synthetic set with the bundled model's preprocessing.
-2. A base network: there is no torch checkpoint of the bundled model in a checkout (only
-   its ONNX graph), so the loop trains a small one of its own (``configs/tiny.yaml``'s
-   layout at the bundled model's 1,024 points) on that set, and exports it with
-   ``suction-grasp export``. This base is far weaker than the bundled model.
-3. ``suction-grasp serve`` on loopback with ``SUCTION_GRASP_RECORD_FRAMES=all`` and a
-   temporary data directory serves it. A robot renders frames of its cell (objects of
-   the synthetic set's test split, never trained on), asks ``/v1/predict``, tries the
+2. ``suction-grasp serve`` on loopback with ``SUCTION_GRASP_RECORD_FRAMES=all`` and a
+   temporary data directory serves the bundled model. A robot renders frames of its
+   cell (objects of the synthetic set's test split), asks ``/v1/predict``, tries the
    grasps in the fallback order until one picks, as the labeller on the TRUE meshes
    judges them (``labels.grasps.judge_grasps``), and reports each try with
    ``client.report``.
-4. ``suction-grasp feedback export`` writes those frames as a dataset;
+3. ``suction-grasp feedback export`` writes those frames as a dataset;
    ``suction-grasp train --config configs/finetune_feedback.yaml --feedback-data`` fine-
-   tunes the base on it mixed with the synthetic set; the result is exported too.
-5. A second server with both bundles answers held-out frames of the same cell (scenes
+   tunes the bundled model itself (``init_from`` the bundle directory: the network is
+   rebuilt from its graph, ``model_export.import_bundle``) on it mixed with the
+   synthetic set; the result is exported with ``suction-grasp export``.
+4. A second server with both bundles answers held-out frames of the same cell (scenes
    the robot never reported on) with each model; the true meshes judge the first grasp
    and the first three.
 
     nice -n 5 .venv/bin/python benchmarks/feedback_loop.py [--frames 40 --test-frames 30]
 
 Every step runs single-threaded (``OMP_NUM_THREADS=1``) under ``nice``. The defaults
-finish in a few minutes on two shared cores; ``--json`` writes the figures.
+finish in about ten minutes on two shared cores; ``--json`` writes the figures.
 """
 
 from __future__ import annotations
@@ -63,6 +61,9 @@ READY_TIMEOUT_S = 120.0
 HELD_OUT_START = 100_000
 #: Objects of the cell: the synthetic set's test split, unseen in training.
 CELL_SPLIT = "test"
+#: The served model before and after the fine-tune (directory and, after, model name).
+BASE = "bundled"
+TUNED = "bundled-ft"
 
 
 def _cli() -> list[str]:
@@ -127,13 +128,6 @@ class Server:
         self._log.close()
 
 
-def _tiny_layout(num_points: int) -> dict[str, Any]:
-    tiny = yaml.safe_load((REPO / "configs" / "tiny.yaml").read_text())
-    layout = {key: tiny[key] for key in ("backbone", "classifier", "selection", "chamfer")}
-    layout["backbone"]["num_points"] = num_points
-    return layout
-
-
 def play(client: GraspClient, cell: SyntheticCell, indices: range, *, report: bool,
          model: str | None = None) -> dict[str, Any]:
     """Send each frame, try up to ``TRIES`` grasps in order until one picks (reporting
@@ -165,10 +159,10 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--synth-scenes", type=int, default=40,
                         help="synthetic scenes (8/1/1 train/val/test)")
-    parser.add_argument("--base-steps", type=int, default=400)
     parser.add_argument("--frames", type=int, default=40, help="frames the robot reports on")
     parser.add_argument("--test-frames", type=int, default=30, help="held-out frames")
     parser.add_argument("--finetune-steps", type=int, default=300)
+    parser.add_argument("--batch-size", type=int, default=4, help="fine-tune batch size")
     parser.add_argument("--kind", default="single", choices=["single", "clutter", "mixed"])
     parser.add_argument("--seed", type=int, default=7)
     parser.add_argument("--workdir", type=Path, default=None,
@@ -194,20 +188,8 @@ def main(argv: list[str] | None = None) -> int:
               "--voxel", str(preprocess.voxel_size_m), "--outliers", preprocess.outlier_method,
               "--support-removal", str(preprocess.support_removal_m), "--no-progress"], log)
 
-        base_cfg = work / "base.yaml"
-        base_cfg.write_text(yaml.safe_dump({
-            "base": str(REPO / "configs" / "tiny.yaml"), **_tiny_layout(manifest.num_points),
-            "name": "cell-base", "output_dir": str(work / "base"), "steps": args.base_steps,
-            "batch_size": 4, "eval_every": args.base_steps, "checkpoint_every": args.base_steps,
-            "log_every": 50, "progress_bar": False, "num_threads": 1,
-            "single_point": {"enabled": False},
-            "loss": {"quality_weight": 1.0, "positive_class_weight": 4.0},
-            "data": {"kind": "shards", "root": str(synth)}}))
-        _run([*_cli(), "train", "--config", str(base_cfg)], log)
         models = work / "models"
-        _run([*_cli(), "export", "--checkpoint", str(work / "base" / "last.pt"), "--out",
-              str(models / "cell-base"), "--data", str(synth), "--name", "cell-base",
-              "--parity-scenes", "2"], log)
+        shutil.copytree(bundled, models / BASE)
 
         # The cell's objects: the synthetic set's own split (split.json), its test part.
         cell = SyntheticCell(SynthConfig(seed=args.seed + 1, kind=args.kind,
@@ -216,7 +198,7 @@ def main(argv: list[str] | None = None) -> int:
                                  json.loads((synth / "split.json").read_text())))
         data_dir = work / "service-data"
         start = time.perf_counter()
-        with Server({"SUCTION_GRASP_MODEL_DIR": str(models / "cell-base"),
+        with Server({"SUCTION_GRASP_MODEL_DIR": str(models / BASE),
                      "SUCTION_GRASP_DATA_DIR": str(data_dir),
                      "SUCTION_GRASP_RECORD_FRAMES": "all"}, log) as server, \
                 GraspClient(server.url, timeout=60) as client:
@@ -226,30 +208,30 @@ def main(argv: list[str] | None = None) -> int:
 
         feedback = work / "feedback"
         _run([*_cli(), "feedback", "export", "--out", str(feedback), "--data-dir",
-              str(data_dir), "--model", str(models / "cell-base")], log)
+              str(data_dir), "--model", str(models / BASE)], log)
         card = json.loads((feedback / "dataset.json").read_text())
 
         ft_cfg = work / "finetune.yaml"
         ft_cfg.write_text(yaml.safe_dump({
-            "base": str(REPO / "configs" / "finetune_feedback.yaml"),
-            **_tiny_layout(manifest.num_points), "name": "cell-ft",
-            "output_dir": str(work / "ft"), "init_from": str(work / "base" / "last.pt"),
-            "steps": args.finetune_steps, "batch_size": 4,
+            "base": str(REPO / "configs" / "finetune_feedback.yaml"), "name": TUNED,
+            "output_dir": str(work / "ft"), "init_from": str(models / BASE),
+            "steps": args.finetune_steps, "batch_size": args.batch_size,
             "eval_every": args.finetune_steps, "checkpoint_every": args.finetune_steps,
             "log_every": 50, "progress_bar": False, "num_threads": 1,
             "data": {"root": str(synth), "max_val_scenes": 8}}))
         _run([*_cli(), "train", "--config", str(ft_cfg), "--feedback-data", str(feedback)], log)
         _run([*_cli(), "export", "--checkpoint", str(work / "ft" / "last.pt"), "--out",
-              str(models / "cell-ft"), "--data", str(synth), "--name", "cell-ft",
-              "--parity-scenes", "2"], log)
+              str(models / TUNED), "--data", str(synth), "--name", TUNED,
+              "--parity-scenes", "4"], log)
 
         held_out = range(HELD_OUT_START, HELD_OUT_START + args.test_frames)
         rows = {}
         with Server({"SUCTION_GRASP_MODEL_DIR": str(models),
                      "SUCTION_GRASP_RECORD_ANSWERS": "false"}, log) as server, \
                 GraspClient(server.url, timeout=60) as client:
-            for name in ("cell-base", "cell-ft"):
-                rows[name] = play(client, cell, held_out, report=False, model=name)
+            for directory in (BASE, TUNED):
+                name = read_manifest(models / directory).name
+                rows[directory] = play(client, cell, held_out, report=False, model=name)
         figures = {
             "robot": robot,
             "feedback_set": {"scenes": card["splits"]["train"]["num_scenes"],
@@ -263,9 +245,9 @@ def main(argv: list[str] | None = None) -> int:
               f"(robot's success within {TRIES}: {100 * robot[f'success_any_of_{TRIES}']:.1f} %)"
               f"; exported {figures['feedback_set']['scenes']} scenes")
         print(f"held-out frames: {args.test_frames} (same cell, never reported)")
-        print(f"{'model':<10} {'first grasp':>12} {f'within {TRIES}':>10}")
+        print(f"{'model':<12} {'first grasp':>12} {f'within {TRIES}':>10}")
         for name, row in rows.items():
-            print(f"{name:<10} {100 * row['success_top1']:>11.1f} % "
+            print(f"{name:<12} {100 * row['success_top1']:>11.1f} % "
                   f"{100 * row[f'success_any_of_{TRIES}']:>8.1f} %")
         print(f"wall time {figures['wall_time_s']:.0f} s")
         if args.json:
