@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
+from typing import Any
 
 from model_export.export import (
     CANDIDATE_SOURCES,
@@ -25,7 +26,12 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
         "onnxruntime against torch on held-out scenes (scores within 1e-4, identical "
         "sampled points), and only then write the bundle.",
     )
-    parser.add_argument("--checkpoint", required=True, help="training checkpoint (.pt)")
+    source = parser.add_mutually_exclusive_group(required=True)
+    source.add_argument("--checkpoint", help="training checkpoint (.pt)")
+    source.add_argument("--bundle", default=None,
+                        help="a model bundle to export again with this exporter: its network "
+                        "is rebuilt from its graph (as `suction-grasp import` does), its "
+                        "manifest's facts are kept; --data calibrates and checks it")
     parser.add_argument("--out", required=True, help="bundle directory to write")
     parser.add_argument("--data", default=None, help="dataset root for held-out parity scenes")
     parser.add_argument("--split", default="val", help="dataset split for parity (default: val)")
@@ -51,11 +57,14 @@ def run(args: argparse.Namespace) -> int:
     # The ONNX optimiser logs every deduplicated initializer at INFO.
     logging.getLogger("onnx_ir").setLevel(logging.WARNING)
     try:
-        manifest = export_checkpoint(
-            args.checkpoint, args.out, data_root=args.data, split=args.split, name=args.name,
-            version=args.version, evaluation_path=args.evaluation,
-            parity_scenes=args.parity_scenes, candidates=args.candidates,
-        )
+        if args.bundle is not None:
+            manifest = _reexport(args)
+        else:
+            manifest = export_checkpoint(
+                args.checkpoint, args.out, data_root=args.data, split=args.split,
+                name=args.name, version=args.version, evaluation_path=args.evaluation,
+                parity_scenes=args.parity_scenes, candidates=args.candidates,
+            )
     except ExportError as exc:
         print(f"export failed, nothing written: {exc}", file=sys.stderr)
         return 1
@@ -64,6 +73,29 @@ def run(args: argparse.Namespace) -> int:
           f"max |score diff| {manifest.parity.max_abs_point_score_diff:.2e}, sampled points "
           "identical")
     return 0
+
+
+def _reexport(args: argparse.Namespace) -> Any:
+    """``--bundle``: the bundle's network exported again (``import_bundle.reexport_bundle``);
+    calibration and parity scenes from ``--data``/``--split`` (or synthetic clouds)."""
+    from pathlib import Path
+
+    from model_export.import_bundle import (
+        DEFAULT_CALIBRATION_SCENES,
+        calibration_scenes,
+        read_network_shape,
+        reexport_bundle,
+    )
+
+    if Path(args.bundle).resolve() == Path(args.out).resolve():
+        raise ExportError("--out must differ from --bundle (write elsewhere, then replace)")
+    scenes, source = calibration_scenes(args.data, args.split,
+                                        DEFAULT_CALIBRATION_SCENES + args.parity_scenes,
+                                        read_network_shape(args.bundle))
+    calibration = scenes[:DEFAULT_CALIBRATION_SCENES]
+    parity = scenes[DEFAULT_CALIBRATION_SCENES:] or scenes[:args.parity_scenes]
+    return reexport_bundle(args.bundle, args.out, calibration, parity, source,
+                           version=args.version)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -47,8 +47,10 @@ from model_export.config import TrainConfig
 from model_export.export import (
     DEFAULT_PARITY_SCENES,
     ExportError,
+    ExportInputs,
     ParityScene,
     check_parity,
+    export_model,
     network_config,
     scenes_from_records,
     synthetic_scenes,
@@ -57,6 +59,7 @@ from model_export.nets.grasp_net import GraspNet
 from model_export.nets.pointnet2 import exact_distances
 from service.inference.manifest import (
     MANIFEST_FILE,
+    MODEL_CARD_FILE,
     BundleError,
     Manifest,
     ParityReport,
@@ -387,6 +390,83 @@ def calibration_scenes(data_root: str | Path | None, split: str, count: int, num
     if not scenes:
         raise ExportError(f"no scenes in split {split!r} under {data_root}")
     return scenes, f"dataset:{split}"
+
+
+#: The model card's section that describes the training data (``render_model_card``).
+_DATA_HEADING = "## Data"
+#: The line that ends that description in a rendered card.
+_DATA_END = "- dataset card sha256:"
+
+
+def _card_sections(card: str) -> list[tuple[str, str]]:
+    """``(heading, text)`` of every ``## `` section of a model card, in order (the part
+    before the first heading under heading "")."""
+    sections: list[tuple[str, str]] = []
+    heading, lines = "", []
+    for line in card.splitlines():
+        if line.startswith("## "):
+            sections.append((heading, "\n".join(lines)))
+            heading, lines = line, []
+        else:
+            lines.append(line)
+    sections.append((heading, "\n".join(lines)))
+    return sections
+
+
+def _data_description(card: str) -> str | None:
+    """The dataset description of a rendered card's "Data" section, or None."""
+    for heading, text in _card_sections(card):
+        if heading == _DATA_HEADING and _DATA_END in text:
+            return text.split(_DATA_END, 1)[0].strip()
+    return None
+
+
+def carry_card_sections(old: str, new: str) -> str:
+    """``new`` with every section of ``old`` that ``new`` lacks (one written beside the
+    rendered card, such as the transfer figures) put back after the section it followed."""
+    new_sections = _card_sections(new)
+    headings = {h for h, _ in new_sections}
+    previous = ""
+    for heading, text in _card_sections(old):
+        if heading not in headings:
+            at = next(i for i, (h, _) in enumerate(new_sections) if h == previous) + 1
+            new_sections.insert(at, (heading, text))
+            headings.add(heading)
+        previous = heading
+    card = "\n".join(f"{h}\n{t}" if h else t for h, t in new_sections)
+    return card + "\n" if new.endswith("\n") and not card.endswith("\n") else card
+
+
+def reexport_bundle(model_dir: str | Path, out_dir: str | Path,
+                    calibration: Sequence[ParityScene], parity: Sequence[ParityScene],
+                    parity_source: str, version: str | None = None) -> Manifest:
+    """Export a bundle's network again with this exporter (``suction-grasp export
+    --bundle``): the same weights in the graph today's network code gives, checked
+    against the old graph (import) and the new one (export), with the manifest's facts
+    (metrics, training, dataset) carried over and the card's extra sections kept."""
+    model_dir, out_dir = Path(model_dir), Path(out_dir)
+    result = import_bundle(model_dir, calibration, parity, parity_source)
+    old = result.manifest
+    old_card = (model_dir / MODEL_CARD_FILE).read_text(encoding="utf-8") \
+        if (model_dir / MODEL_CARD_FILE).is_file() else ""
+    info = ExportInputs(
+        num_points=old.num_points, preprocess=dict(old.preprocess),
+        cup_radius_m=old.cup_radius_m, positive_threshold=old.positive_threshold,
+        training_config=dict(old.training_config), name=old.name, version=version,
+        metrics=dict(old.metrics), metrics_source=old.metrics_source,
+        baseline_metrics=dict(old.baseline_metrics),
+        dataset_card_sha256=old.dataset_card_sha256,
+        dataset_description=_data_description(old_card) or "not recorded (re-exported bundle)",
+        training={**old.training,
+                  "exported_again_from": f"{old.version} (sha256 {old.sha256[:12]})"},
+        label_quality_threshold=old.label_quality_threshold,
+        candidates=str(old.exporter.get("candidates", "sampler")),
+    )
+    manifest = export_model(result.net, out_dir, info, parity, parity_source)
+    card_path = out_dir / MODEL_CARD_FILE
+    card_path.write_text(carry_card_sections(old_card, card_path.read_text(encoding="utf-8")),
+                         encoding="utf-8")
+    return manifest
 
 
 def read_network_shape(model_dir: str | Path) -> int:

@@ -16,7 +16,8 @@ from model_export.export import (
     load_checkpoint_network,
     synthetic_scenes,
 )
-from model_export.import_bundle import import_bundle, write_checkpoint
+from model_export.export_cli import main as export_main
+from model_export.import_bundle import import_bundle, reexport_bundle, write_checkpoint
 from model_export.import_cli import main
 from model_export.nets.classifier import positive_probability
 from model_export.nets.grasp_net import GraspTrainModule
@@ -162,3 +163,38 @@ def test_cli_writes_a_checkpoint_and_names_what_went_wrong(small_checkpoint, tmp
     assert main(["--model", str(tmp_path / "nowhere"), "--out", str(tmp_path / "x.pt")]) == 1
     assert "import failed, nothing written" in capsys.readouterr().err
     assert not (tmp_path / "x.pt").exists()
+
+
+def test_a_bundle_exported_again_keeps_its_facts_sections_and_answers(small_checkpoint,
+                                                                       tmp_path):
+    first = export_checkpoint(small_checkpoint, tmp_path / "bundle")
+    card = tmp_path / "bundle" / "MODEL_CARD.md"
+    extra = "## Field notes\n\nMeasured on the cell: fine.\n"
+    text = card.read_text()
+    card.write_text(text.replace("## Held-out metrics", extra + "\n## Held-out metrics"))
+    scenes = synthetic_scenes(first.num_points, 6, seed=21)
+    again = reexport_bundle(tmp_path / "bundle", tmp_path / "again", scenes[:4], scenes[4:],
+                            "synthetic")
+    for key in ("name", "metrics", "baseline_metrics", "training_config", "preprocess",
+                "dataset_card_sha256", "cup_radius_m", "label_quality_threshold"):
+        assert getattr(again, key) == getattr(first, key), key
+    assert again.training["exported_again_from"].startswith(first.version)
+    new_card = (tmp_path / "again" / "MODEL_CARD.md").read_text()
+    assert new_card.index("## Training") < new_card.index("## Field notes") \
+        < new_card.index("## Held-out metrics")
+    assert "Measured on the cell: fine." in new_card and new_card.endswith("\n")
+    old_session = load_bundle(tmp_path / "bundle").session
+    new_session = load_bundle(tmp_path / "again").session
+    for scene in synthetic_scenes(first.num_points, 3, seed=22):
+        a = old_session.run(scene.points_m, scene.normals, None)
+        b = new_session.run(scene.points_m, scene.normals, None)
+        assert np.abs(a.point_scores - b.point_scores).max() < 1e-4
+        assert np.array_equal(a.sample_indices, b.sample_indices)
+
+
+def test_export_cli_refuses_to_overwrite_the_bundle_it_reads(small_checkpoint, tmp_path,
+                                                             capsys):
+    export_checkpoint(small_checkpoint, tmp_path / "bundle")
+    assert export_main(["--bundle", str(tmp_path / "bundle"), "--out",
+                        str(tmp_path / "bundle")]) == 1
+    assert "--out must differ from --bundle" in capsys.readouterr().err
