@@ -32,8 +32,11 @@ logger = logging.getLogger(__name__)
 #: Version of the generator; bump when the data it makes changes meaning.
 GENERATOR_VERSION = "1.1.0"
 #: Attempts per scene before giving up (an attempt fails when the camera sees too few
-#: points of the workspace, e.g. looking past the objects).
-MAX_ATTEMPTS = 8
+#: points of the workspace, e.g. looking past the objects, or a single small object
+#: leaves fewer than ``MIN_CLOUD_POINTS`` above the support: measured, 8 attempts in a
+#: row for one scene of a single-object set). Attempt k draws from (seed, index, k), so
+#: a scene that succeeded within fewer attempts is the same scene.
+MAX_ATTEMPTS = 32
 #: An observation needs at least this many preprocessed points to become a scene.
 MIN_CLOUD_POINTS = 256
 #: ... and at least this many of its input points on objects.

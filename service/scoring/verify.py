@@ -29,6 +29,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from service.geometry.camera import CameraIntrinsics, project
+from service.geometry.normals import smallest_eigenvectors
 from service.geometry.preprocess import Cloud
 from service.geometry.transform import transform_points
 from service.pose.ranking import excluded_mask
@@ -176,8 +177,7 @@ def footprint_normals(
         for j in range(i, 3):
             second = np.bincount(owner, d[:, i] * d[:, j], minlength=num) / safe
             cov[:, i, j] = cov[:, j, i] = second - mean[:, i] * mean[:, j]
-    _, vecs = np.linalg.eigh(cov)
-    normals = vecs[:, :, 0]
+    normals = smallest_eigenvectors(cov)
     few = counts < 3
     normals[few] = -contacts[few] / np.linalg.norm(contacts[few], axis=1, keepdims=True)
     flip = np.einsum("ij,ij->i", normals, contacts) > 0  # must face the camera at the origin

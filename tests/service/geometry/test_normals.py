@@ -4,7 +4,12 @@ from __future__ import annotations
 
 import numpy as np
 
-from service.geometry.normals import depth_image_normals, estimate_normals, plane_fit_normals
+from service.geometry.normals import (
+    depth_image_normals,
+    estimate_normals,
+    plane_fit_normals,
+    smallest_eigenvectors,
+)
 
 
 def tilted_plane(normal: np.ndarray, centre: np.ndarray, n: int = 30, spacing: float = 0.003):
@@ -61,3 +66,32 @@ def test_depth_image_normals_face_the_camera_and_fail_at_depth_jumps() -> None:
     normals, valid = depth_image_normals(depth, pixel_rays(intr), pixels, 3, 0.01)
     assert valid.tolist() == [True, True, False, False]
     np.testing.assert_allclose(normals[:2], [[0, 0, -1], [0, 0, -1]], atol=1e-6)
+
+
+def test_smallest_eigenvectors_match_lapack_including_repeated_eigenvalues() -> None:
+    rng = np.random.default_rng(4)
+    x = rng.normal(size=(2000, 3, 3))
+    cov = x @ x.transpose(0, 2, 1)
+    # Plane-fit covariances: two large eigenvalues and a small one, at the scales of a
+    # cup's footprint (variances near (1 cm)^2, noise near (1 mm)^2).
+    basis = np.linalg.qr(rng.normal(size=(500, 3, 3)))[0]
+    scales = np.stack([rng.uniform(1e-5, 1e-4, 500), rng.uniform(1e-5, 1e-4, 500),
+                       rng.uniform(1e-8, 1e-6, 500)], axis=1)
+    planes = basis @ (scales[:, :, None] * basis.transpose(0, 2, 1))
+    # Repeated and zero eigenvalues: the closed form's ill-conditioned cases.
+    special = np.stack([np.eye(3), np.diag([1.0, 1.0, 2.0]), np.diag([3.0, 1.0, 1.0]),
+                        np.zeros((3, 3)), np.diag([0.0, 0.0, 1.0])])
+    matrices = np.concatenate([cov, planes, special])
+    got = smallest_eigenvectors(matrices)
+    values, vectors = np.linalg.eigh(matrices)
+    assert np.allclose(np.linalg.norm(got, axis=1), 1.0)
+    residual = np.linalg.norm(np.einsum("nij,nj->ni", matrices, got) - values[:, :1] * got,
+                              axis=1)
+    assert residual.max() <= 1e-9 * max(1.0, float(np.abs(values).max()))
+    # Where the smallest eigenvalue is simple the vector is LAPACK's up to sign.
+    simple = (values[:, 1] - values[:, 0]) > 1e-6 * values[:, 2]
+    assert np.allclose(np.abs(np.einsum("ni,ni->n", got[simple], vectors[simple, :, 0])), 1.0,
+                       atol=1e-9)
+    # The plane fits' normals are their small axis.
+    assert np.allclose(np.abs(np.einsum("ni,ni->n", got[2000:2500], basis[:, :, 2])), 1.0,
+                       atol=1e-6)
