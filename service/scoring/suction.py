@@ -339,6 +339,18 @@ def seal_spacing_radius(cup_radius_m: float, params: SuctionModelParams) -> floa
     return math.hypot(cup_radius_m + params.ring_band_m, params.seal_height_window * cup_radius_m)
 
 
+def per_pair(values: np.ndarray, owner: np.ndarray) -> np.ndarray:
+    """``values[owner]``: the row of each (centre, point) pair's centre. Where ``owner``
+    ascends (the order every ``Surface.neighbourhoods`` gather here returns) a run-length
+    repeat of the rows, several times faster than the fancy index and the same values."""
+    owner = np.asarray(owner)
+    if len(owner) > 1 and bool(np.all(owner[1:] >= owner[:-1])) and owner[0] >= 0:
+        counts = np.bincount(owner, minlength=len(values))
+        if len(counts) == len(values):
+            return np.repeat(values, counts, axis=0)
+    return values[owner]
+
+
 def seal_scores(
     surface: Surface,
     contacts_m: np.ndarray,
@@ -369,10 +381,10 @@ def seal_scores(
         max_gap = np.floor(params.spacing_gap_factor * spacing / bin_arc).astype(np.int64)
     query_radius = math.hypot(r + float(band.max()), height_window)
     owner, points = surface.neighbourhoods(contacts, query_radius)
-    d = np.asarray(points, dtype=np.float64) - contacts[owner]
+    d = np.asarray(points, dtype=np.float64) - per_pair(contacts, owner)
     # Height z' along the cup's axis and distance rho from it; x' and y' (for the
     # angle) only on the ring.
-    zp = np.einsum("ij,ij->i", d, frames[owner, 2])
+    zp = np.einsum("ij,ij->i", d, per_pair(np.ascontiguousarray(frames[:, 2]), owner))
     rho = np.sqrt(np.maximum(np.einsum("ij,ij->i", d, d) - zp * zp, 0.0))
     in_window = np.abs(zp) <= height_window
 
@@ -380,10 +392,11 @@ def seal_scores(
     hit = in_window & (rho < r) & (zp > params.intrusion_m)
     intruded[owner[hit]] = True
 
-    ring = in_window & (np.abs(rho - r) < band[owner])
-    d_ring, ring_frames = d[ring], frames[owner[ring]]
-    angle = np.arctan2(np.einsum("ij,ij->i", d_ring, ring_frames[:, 1]),
-                       np.einsum("ij,ij->i", d_ring, ring_frames[:, 0]))
+    ring = in_window & (np.abs(rho - r) < per_pair(band, owner))
+    d_ring = d[ring]
+    ring_axes = per_pair(frames[:, :2], owner[ring])
+    angle = np.arctan2(np.einsum("ij,ij->i", d_ring, ring_axes[:, 1]),
+                       np.einsum("ij,ij->i", d_ring, ring_axes[:, 0]))
     bin_idx = np.floor((angle + math.pi) / (2 * math.pi) * bins).astype(np.int64) % bins
     heights_flat = np.full(num * bins, -np.inf)
     np.maximum.at(heights_flat, owner[ring] * bins + bin_idx, zp[ring])
@@ -447,8 +460,8 @@ def collision_mask(
     centres = contacts + frames[:, 2] * (near + far) / 2
     radius = math.hypot((far - near) / 2, cup_radius_m)
     owner, points = obstacles.neighbourhoods(centres, radius)
-    d = np.asarray(points, dtype=np.float64) - contacts[owner]
-    local = np.einsum("kij,kj->ki", frames[owner], d)
+    d = np.asarray(points, dtype=np.float64) - per_pair(contacts, owner)
+    local = np.einsum("kij,kj->ki", per_pair(frames, owner), d)
     inside = (
         (local[:, 2] >= near)
         & (local[:, 2] <= far)

@@ -40,6 +40,7 @@ from service.scoring.suction import (
     SuctionScores,
     Surface,
     collision_mask,
+    per_pair,
     seal_scores,
     seal_spacing_radius,
     suction_frames,
@@ -167,7 +168,7 @@ def footprint_normals(
     contacts = np.asarray(contacts_cam_m, dtype=np.float64).reshape(-1, 3)
     num = len(contacts)
     owner, points = surface.neighbourhoods(contacts, radius_m)
-    d = np.asarray(points, dtype=np.float64) - contacts[owner]
+    d = np.asarray(points, dtype=np.float64) - per_pair(contacts, owner)
     counts = np.bincount(owner, minlength=num).astype(np.float64)
     safe = np.maximum(counts, 1.0)
     sums = np.stack([np.bincount(owner, d[:, i], minlength=num) for i in range(3)], 1)

@@ -14,6 +14,7 @@ from service.scoring.suction import (
     DepthSurface,
     SuctionModelParams,
     SurfaceIndex,
+    per_pair,
     score_suction,
     seal_scores,
     suction_frames,
@@ -212,3 +213,15 @@ def test_depth_surface_seals_like_the_dense_model_on_a_rendered_box() -> None:
     assert seal[0] == pytest.approx(1.0, abs=1e-6)
     assert seal[1] == pytest.approx(closed_form_tilt_seal(10.0), abs=0.04)
     assert seal[2] == 0.0
+
+
+def test_per_pair_is_the_fancy_index_in_any_owner_order():
+    rng = np.random.default_rng(2)
+    values = rng.normal(size=(7, 3, 3))
+    ascending = np.sort(rng.integers(0, 7, 200))
+    ascending[:5] = 0  # runs, and centres with no pair at all
+    shuffled = rng.permutation(ascending)
+    for owner in (ascending, shuffled, ascending[:1], ascending[:0], np.array([6, 6, 6])):
+        assert np.array_equal(per_pair(values, owner), values[owner])
+    with pytest.raises(IndexError):
+        per_pair(values, np.array([0, 3, 9]))
