@@ -437,30 +437,36 @@ def _components(grid: _Grid, roi: np.ndarray, params: SceneParams, focal: float)
     z = grid.points[..., 2]
     link = np.maximum(params.link_min_m, params.link_spacings * z * grid.stride / focal)
     sin_tol = math.sin(math.radians(params.concave_tolerance_deg))
-    with np.errstate(invalid="ignore"):
-        view = -grid.points / _distance(grid.points, np.zeros(3))[..., None]
-        slant = np.abs(np.einsum("hwi,hwi->hw", np.nan_to_num(view), grid.normals))
+    # Per-cell values as flat tables, the slant (|view . normal|) on the ROI cells only:
+    # links are computed on the ROI's neighbour pairs alone, a fraction of the grid.
+    points = grid.points.reshape(-1, 3)
+    normals = grid.normals.reshape(-1, 3)
+    normal_ok = grid.normal_ok.reshape(-1)
+    link_flat = link.reshape(-1)
+    slant = np.zeros(h * w)
+    cells = np.flatnonzero(roi.reshape(-1))
+    view = -points[cells] / _distance(points[cells], np.zeros(3))[:, None]
+    slant[cells] = np.abs(np.einsum("ij,ij->i", view, normals[cells]))
     rows, cols = [], []
     for a, b in (((slice(None), slice(None, -1)), (slice(None), slice(1, None))),
                  ((slice(None, -1), slice(None)), (slice(1, None), slice(None)))):
         both = roi[a] & roi[b]
-        d = grid.points[b] - grid.points[a]
-        with np.errstate(invalid="ignore"):
-            dist = np.sqrt(np.einsum("...i,...i->...", d, d))
-            near = both & (dist <= np.minimum(link[a], link[b]))
-            unit = d / np.where(dist > 0, dist, 1.0)[..., None]
-            # Concave crease: (n_b - n_a) . (p_b - p_a) < 0 (METHOD: convexity criterion).
-            convexity = np.einsum("hwi,hwi->hw", grid.normals[b] - grid.normals[a], unit)
-        known = grid.normal_ok[a] & grid.normal_ok[b]
-        with np.errstate(invalid="ignore"):
-            base = np.minimum(link[a], link[b])
-            close = dist <= params.link_spacings_unknown * base / params.link_spacings
-            # On a surface seen at a grazing angle neighbouring cells lie further apart.
-            reach = base / np.maximum(np.minimum(slant[a], slant[b]), MIN_SLANT_COS)
-            ok_known = both & (dist <= reach) & (convexity >= -sin_tol)
-        near = np.where(known, ok_known, near & close)
-        rows.append(ids[a][near])
-        cols.append(ids[b][near])
+        ia, ib = ids[a][both], ids[b][both]
+        d = points[ib] - points[ia]
+        dist = np.sqrt(np.einsum("ij,ij->i", d, d))
+        base = np.minimum(link_flat[ia], link_flat[ib])
+        near = dist <= base
+        unit = d / np.where(dist > 0, dist, 1.0)[:, None]
+        # Concave crease: (n_b - n_a) . (p_b - p_a) < 0 (METHOD: convexity criterion).
+        convexity = np.einsum("ij,ij->i", normals[ib] - normals[ia], unit)
+        known = normal_ok[ia] & normal_ok[ib]
+        close = dist <= params.link_spacings_unknown * base / params.link_spacings
+        # On a surface seen at a grazing angle neighbouring cells lie further apart.
+        reach = base / np.maximum(np.minimum(slant[ia], slant[ib]), MIN_SLANT_COS)
+        ok_known = (dist <= reach) & (convexity >= -sin_tol)
+        linked = np.where(known, ok_known, near & close)
+        rows.append(ia[linked])
+        cols.append(ib[linked])
     # Bridges over holes: cells k apart along a row or column with nothing but missing
     # depth between them (a shiny patch, a dropout streak) are linked when close in 3-D,
     # so a patchy object stays one instance.
