@@ -546,14 +546,16 @@ def _cut_by_border(grid: _Grid, above: np.ndarray, steep: np.ndarray, labels: np
     above = above & ~steep
     h, w = above.shape
     ids = np.arange(h * w).reshape(h, w)
+    points = grid.points.reshape(-1, 3)
     rows, cols = [], []
     for a, b in (((slice(None), slice(None, -1)), (slice(None), slice(1, None))),
                  ((slice(None, -1), slice(None)), (slice(1, None), slice(None)))):
+        pair = above[a] & above[b]
+        ia, ib = ids[a][pair], ids[b][pair]
         with np.errstate(invalid="ignore"):
-            close = _distance(grid.points[b], grid.points[a]) <= params.cut_link_m
-        sel = above[a] & above[b] & close
-        rows.append(ids[a][sel])
-        cols.append(ids[b][sel])
+            close = _distance(points[ib], points[ia]) <= params.cut_link_m
+        rows.append(ia[close])
+        cols.append(ib[close])
     r, c = np.concatenate(rows), np.concatenate(cols)
     graph = coo_matrix((np.ones(len(r), dtype=np.int8), (r, c)), shape=(h * w, h * w))
     _, comp = connected_components(graph, directed=False)
@@ -577,10 +579,12 @@ def _touch_groups(grid: _Grid, labels: np.ndarray, num: int, link_m: float) -> n
                  ((slice(None, -1), slice(None, -1)), (slice(1, None), slice(1, None))),
                  ((slice(None, -1), slice(1, None)), (slice(1, None), slice(None, -1)))):
         la, lb = labels[a], labels[b]
+        # Distances only across the few boundaries between two instances.
+        sel = (la >= 0) & (lb >= 0) & (la != lb)
+        pa, pb = grid.points[a][sel], grid.points[b][sel]
         with np.errstate(invalid="ignore"):
-            close = _distance(grid.points[b], grid.points[a]) <= link_m
-        sel = (la >= 0) & (lb >= 0) & (la != lb) & close
-        pairs.append(np.stack([la[sel], lb[sel]], axis=1))
+            close = _distance(pb, pa) <= link_m
+        pairs.append(np.stack([la[sel][close], lb[sel][close]], axis=1))
     edges = np.concatenate(pairs)
     graph = coo_matrix((np.ones(len(edges), dtype=np.int8), (edges[:, 0], edges[:, 1])),
                        shape=(num, num))
