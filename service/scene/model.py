@@ -643,6 +643,23 @@ def _extruded_com(
     return com
 
 
+def _box_mean(values: np.ndarray, radius_px: int) -> np.ndarray:
+    """Mean over the (2r+1)^2 window of each pixel, the edge pixels repeated outside the
+    image (``scipy.ndimage.uniform_filter(mode="nearest")`` up to float rounding): sums
+    of shifted views, a row pass then a column pass, several times faster at r = 1."""
+    size = 2 * radius_px + 1
+    h, w = values.shape
+    padded = np.pad(values, radius_px, mode="edge")
+    rows = padded[:, 0:w].copy()
+    for k in range(1, size):
+        rows += padded[:, k:k + w]
+    out = rows[0:h].copy()
+    for k in range(1, size):
+        out += rows[k:k + h]
+    out /= size * size
+    return out
+
+
 def smoothed_depth(depth_m: np.ndarray, valid: np.ndarray | None, radius_px: int,
                    max_step_m: float, fill_min_readings: int | None = None) -> np.ndarray:
     """(H, W) float32 depth averaged over a (2r+1)^2 window where every reading of the
@@ -665,9 +682,9 @@ def smoothed_depth(depth_m: np.ndarray, valid: np.ndarray | None, radius_px: int
     # near the surface's), so that the float32 sums keep sub-millimetre precision.
     ref = float(np.median(depth[ok][::16])) if ok.any() else 0.0
     zc = np.where(ok, depth - ref, 0.0).astype(np.float32)
-    count = ndimage.uniform_filter(ok.astype(np.float32), size, mode="nearest")
-    total = ndimage.uniform_filter(zc, size, mode="nearest")
-    square = ndimage.uniform_filter(zc * zc, size, mode="nearest")
+    count = _box_mean(ok.astype(np.float32), radius_px)
+    total = _box_mean(zc, radius_px)
+    square = _box_mean(zc * zc, radius_px)
     share = np.maximum(count, 1e-6)
     mean = total / share
     var = square / share - mean * mean

@@ -10,7 +10,7 @@ from service.geometry.preprocess import preprocess
 from service.geometry.synthetic import Box, Cylinder, Scene, look_at, render_depth
 from service.policies.analytic import ANALYTIC_PREPROCESS
 from service.scene import build_scene
-from service.scene.model import WARN_UP_FROM_PLANE
+from service.scene.model import WARN_UP_FROM_PLANE, _box_mean
 
 INTR = CameraIntrinsics(fx=600.0, fy=600.0, cx=319.5, cy=239.5, width=640, height=480)
 T_BASE_CAM = look_at(np.array([0.05, -0.30, 0.70]), np.array([0.05, 0.02, 0.0]))
@@ -137,3 +137,17 @@ def test_sparse_readings_count_as_a_wider_sample_spacing() -> None:
     assert abs(float(sparse.reading_density(centre)[0]) - 0.5) < 0.05
     ratio = sparse.sample_spacing_m(centre, 0.015) / dense.sample_spacing_m(centre, 0.015)
     assert abs(float(ratio[0]) - np.sqrt(2.0)) < 0.1
+
+
+def test_box_mean_is_scipys_nearest_mode_uniform_filter():
+    from scipy import ndimage
+
+    rng = np.random.default_rng(5)
+    for radius in (1, 2):
+        values = (rng.normal(size=(31, 47)) * 0.01).astype(np.float32)
+        mask = (rng.random((31, 47)) > 0.4).astype(np.float32)
+        for x in (values, mask):
+            want = ndimage.uniform_filter(x, 2 * radius + 1, mode="nearest")
+            got = _box_mean(x, radius)
+            assert got.dtype == np.float32 and got.shape == x.shape
+            assert np.allclose(got, want, rtol=0, atol=1e-7)
