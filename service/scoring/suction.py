@@ -339,16 +339,27 @@ def seal_spacing_radius(cup_radius_m: float, params: SuctionModelParams) -> floa
     return math.hypot(cup_radius_m + params.ring_band_m, params.seal_height_window * cup_radius_m)
 
 
-def per_pair(values: np.ndarray, owner: np.ndarray) -> np.ndarray:
-    """``values[owner]``: the row of each (centre, point) pair's centre. Where ``owner``
-    ascends (the order every ``Surface.neighbourhoods`` gather here returns) a run-length
-    repeat of the rows, several times faster than the fancy index and the same values."""
+def pair_counts(owner: np.ndarray, num: int) -> np.ndarray | None:
+    """Pairs per centre (num,) where ``owner`` ascends (the order every
+    ``Surface.neighbourhoods`` gather here returns), else None: what ``per_pair`` needs to
+    repeat rows instead of indexing them."""
     owner = np.asarray(owner)
-    if len(owner) > 1 and bool(np.all(owner[1:] >= owner[:-1])) and owner[0] >= 0:
-        counts = np.bincount(owner, minlength=len(values))
-        if len(counts) == len(values):
-            return np.repeat(values, counts, axis=0)
-    return values[owner]
+    if len(owner) == 0 or owner[0] < 0 or not bool(np.all(owner[1:] >= owner[:-1])):
+        return None
+    counts = np.bincount(owner, minlength=num)
+    return counts if len(counts) == num else None
+
+
+def per_pair(values: np.ndarray, owner: np.ndarray,
+             counts: np.ndarray | None = None) -> np.ndarray:
+    """``values[owner]``: the row of each (centre, point) pair's centre, as a run-length
+    repeat of the rows where ``owner`` ascends (several times faster than the fancy
+    index, the same values). ``counts``: ``pair_counts(owner, len(values))`` when the
+    caller has it."""
+    counts = pair_counts(owner, len(values)) if counts is None else counts
+    if counts is None:
+        return values[owner]
+    return np.repeat(values, counts, axis=0)
 
 
 def seal_scores(
@@ -381,10 +392,11 @@ def seal_scores(
         max_gap = np.floor(params.spacing_gap_factor * spacing / bin_arc).astype(np.int64)
     query_radius = math.hypot(r + float(band.max()), height_window)
     owner, points = surface.neighbourhoods(contacts, query_radius)
-    d = np.asarray(points, dtype=np.float64) - per_pair(contacts, owner)
+    counts = pair_counts(owner, num)
+    d = np.asarray(points, dtype=np.float64) - per_pair(contacts, owner, counts)
     # Height z' along the cup's axis and distance rho from it; x' and y' (for the
     # angle) only on the ring.
-    zp = np.einsum("ij,ij->i", d, per_pair(np.ascontiguousarray(frames[:, 2]), owner))
+    zp = np.einsum("ij,ij->i", d, per_pair(np.ascontiguousarray(frames[:, 2]), owner, counts))
     rho = np.sqrt(np.maximum(np.einsum("ij,ij->i", d, d) - zp * zp, 0.0))
     in_window = np.abs(zp) <= height_window
 
@@ -392,7 +404,7 @@ def seal_scores(
     hit = in_window & (rho < r) & (zp > params.intrusion_m)
     intruded[owner[hit]] = True
 
-    ring = in_window & (np.abs(rho - r) < per_pair(band, owner))
+    ring = in_window & (np.abs(rho - r) < per_pair(band, owner, counts))
     d_ring = d[ring]
     ring_axes = per_pair(frames[:, :2], owner[ring])
     angle = np.arctan2(np.einsum("ij,ij->i", d_ring, ring_axes[:, 1]),
@@ -460,8 +472,9 @@ def collision_mask(
     centres = contacts + frames[:, 2] * (near + far) / 2
     radius = math.hypot((far - near) / 2, cup_radius_m)
     owner, points = obstacles.neighbourhoods(centres, radius)
-    d = np.asarray(points, dtype=np.float64) - per_pair(contacts, owner)
-    local = np.einsum("kij,kj->ki", per_pair(frames, owner), d)
+    counts = pair_counts(owner, num)
+    d = np.asarray(points, dtype=np.float64) - per_pair(contacts, owner, counts)
+    local = np.einsum("kij,kj->ki", per_pair(frames, owner, counts), d)
     inside = (
         (local[:, 2] >= near)
         & (local[:, 2] <= far)

@@ -14,6 +14,7 @@ from service.scoring.suction import (
     DepthSurface,
     SuctionModelParams,
     SurfaceIndex,
+    pair_counts,
     per_pair,
     score_suction,
     seal_scores,
@@ -223,5 +224,10 @@ def test_per_pair_is_the_fancy_index_in_any_owner_order():
     shuffled = rng.permutation(ascending)
     for owner in (ascending, shuffled, ascending[:1], ascending[:0], np.array([6, 6, 6])):
         assert np.array_equal(per_pair(values, owner), values[owner])
+        counts = pair_counts(owner, len(values))
+        assert np.array_equal(per_pair(values, owner, counts), values[owner])
+    # Counts (the repeat) only for ascending owners; anything else is indexed.
+    assert np.array_equal(pair_counts(ascending, 7), np.bincount(ascending, minlength=7))
+    assert pair_counts(shuffled, 7) is None and pair_counts(ascending[:0], 7) is None
     with pytest.raises(IndexError):
         per_pair(values, np.array([0, 3, 9]))
