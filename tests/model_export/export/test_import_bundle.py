@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import copy
 import json
+import shutil
 
 import numpy as np
 import pytest
@@ -22,7 +23,12 @@ from model_export.import_cli import main
 from model_export.nets.classifier import positive_probability
 from model_export.nets.grasp_net import GraspTrainModule
 from model_export.train import initialise_from
-from service.inference.manifest import MANIFEST_FILE, canonical_json_sha256, load_bundle
+from service.inference.manifest import (
+    MANIFEST_FILE,
+    canonical_json_sha256,
+    load_bundle,
+    read_manifest,
+)
 from service.models import bundled_model_dir
 
 pytestmark = pytest.mark.filterwarnings(
@@ -44,6 +50,18 @@ def _scores(net, points, normals, *, train_mode: bool) -> torch.Tensor:
     net = copy.deepcopy(net).train(train_mode)
     with torch.no_grad():
         return positive_probability(net.classifier(net.backbone(points, normals)))
+
+
+@pytest.fixture(scope="module")
+def small_bundle(small_checkpoint, tmp_path_factory):
+    """The small checkpoint exported once; tests work on copies."""
+    out = tmp_path_factory.mktemp("small-bundle") / "bundle"
+    export_checkpoint(small_checkpoint, out)
+    return out
+
+
+def _copy_bundle(source, target):
+    shutil.copytree(source, target)
 
 
 @pytest.fixture(scope="module")
@@ -97,9 +115,10 @@ def test_re_created_norms_carry_real_statistics_so_training_starts_from_the_mode
     assert identity > 2 * calibrated
 
 
-def test_an_exported_checkpoint_comes_back_as_the_same_function(small_checkpoint, tmp_path):
+def test_an_exported_checkpoint_comes_back_as_the_same_function(small_checkpoint, small_bundle,
+                                                                tmp_path):
     original, cfg, _ = load_checkpoint_network(small_checkpoint)
-    export_checkpoint(small_checkpoint, tmp_path / "bundle")
+    _copy_bundle(small_bundle, tmp_path / "bundle")
     scenes = synthetic_scenes(cfg.backbone.num_points, 6, seed=5)
     result = import_bundle(tmp_path / "bundle", scenes)
     assert result.config == cfg
@@ -116,8 +135,8 @@ def test_an_exported_checkpoint_comes_back_as_the_same_function(small_checkpoint
     assert manifest.cup_radius_m == pytest.approx(0.012)
 
 
-def test_a_manifest_that_does_not_describe_its_graph_is_refused(small_checkpoint, tmp_path):
-    export_checkpoint(small_checkpoint, tmp_path / "bundle")
+def test_a_manifest_that_does_not_describe_its_graph_is_refused(small_bundle, tmp_path):
+    _copy_bundle(small_bundle, tmp_path / "bundle")
     path = tmp_path / "bundle" / MANIFEST_FILE
     manifest = json.loads(path.read_text())
     config = manifest["training_config"]
@@ -129,9 +148,10 @@ def test_a_manifest_that_does_not_describe_its_graph_is_refused(small_checkpoint
         import_bundle(tmp_path / "bundle", scenes)
 
 
-def test_init_from_a_bundle_starts_the_run_at_the_bundled_network(small_checkpoint, tmp_path):
+def test_init_from_a_bundle_starts_the_run_at_the_bundled_network(small_checkpoint, small_bundle,
+                                                                  tmp_path):
     original, cfg, _ = load_checkpoint_network(small_checkpoint)
-    export_checkpoint(small_checkpoint, tmp_path / "bundle")
+    _copy_bundle(small_bundle, tmp_path / "bundle")
     run = cfg.model_copy(update={"data": cfg.data.model_copy(update={"kind": "procedural"}),
                                  "init_from": str(tmp_path / "bundle")})
     module = GraspTrainModule(run)
@@ -149,8 +169,8 @@ def test_init_from_a_bundle_starts_the_run_at_the_bundled_network(small_checkpoi
         initialise_from(GraspTrainModule(other), tmp_path / "bundle", other)
 
 
-def test_cli_writes_a_checkpoint_and_names_what_went_wrong(small_checkpoint, tmp_path, capsys):
-    export_checkpoint(small_checkpoint, tmp_path / "bundle")
+def test_cli_writes_a_checkpoint_and_names_what_went_wrong(small_bundle, tmp_path, capsys):
+    _copy_bundle(small_bundle, tmp_path / "bundle")
     out = tmp_path / "ck" / "imported.pt"
     assert main(["--model", str(tmp_path / "bundle"), "--out", str(out),
                  "--calibration-scenes", "4", "--parity-scenes", "2"]) == 0
@@ -165,9 +185,9 @@ def test_cli_writes_a_checkpoint_and_names_what_went_wrong(small_checkpoint, tmp
     assert not (tmp_path / "x.pt").exists()
 
 
-def test_a_bundle_exported_again_keeps_its_facts_sections_and_answers(small_checkpoint,
-                                                                       tmp_path):
-    first = export_checkpoint(small_checkpoint, tmp_path / "bundle")
+def test_a_bundle_exported_again_keeps_its_facts_sections_and_answers(small_bundle, tmp_path):
+    _copy_bundle(small_bundle, tmp_path / "bundle")
+    first = read_manifest(tmp_path / "bundle")
     card = tmp_path / "bundle" / "MODEL_CARD.md"
     extra = "## Field notes\n\nMeasured on the cell: fine.\n"
     text = card.read_text()
@@ -192,9 +212,8 @@ def test_a_bundle_exported_again_keeps_its_facts_sections_and_answers(small_chec
         assert np.array_equal(a.sample_indices, b.sample_indices)
 
 
-def test_export_cli_refuses_to_overwrite_the_bundle_it_reads(small_checkpoint, tmp_path,
-                                                             capsys):
-    export_checkpoint(small_checkpoint, tmp_path / "bundle")
+def test_export_cli_refuses_to_overwrite_the_bundle_it_reads(small_bundle, tmp_path, capsys):
+    _copy_bundle(small_bundle, tmp_path / "bundle")
     assert export_main(["--bundle", str(tmp_path / "bundle"), "--out",
                         str(tmp_path / "bundle")]) == 1
     assert "--out must differ from --bundle" in capsys.readouterr().err
