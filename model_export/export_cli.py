@@ -82,18 +82,14 @@ def _reexport(args: argparse.Namespace) -> Any:
 
     from model_export.import_bundle import (
         DEFAULT_CALIBRATION_SCENES,
-        calibration_scenes,
-        read_network_shape,
+        calibration_and_parity,
         reexport_bundle,
     )
 
     if Path(args.bundle).resolve() == Path(args.out).resolve():
         raise ExportError("--out must differ from --bundle (write elsewhere, then replace)")
-    scenes, source = calibration_scenes(args.data, args.split,
-                                        DEFAULT_CALIBRATION_SCENES + args.parity_scenes,
-                                        read_network_shape(args.bundle))
-    calibration = scenes[:DEFAULT_CALIBRATION_SCENES]
-    parity = scenes[DEFAULT_CALIBRATION_SCENES:] or scenes[:args.parity_scenes]
+    calibration, parity, source = calibration_and_parity(
+        args.bundle, args.data, args.split, DEFAULT_CALIBRATION_SCENES, args.parity_scenes)
     return reexport_bundle(args.bundle, args.out, calibration, parity, source,
                            version=args.version)
 

@@ -164,8 +164,8 @@ def _inputs(net: GraspNet, scene: ParityScene) -> list[torch.Tensor]:
     inputs = [torch.from_numpy(scene.points_m)[None], torch.from_numpy(scene.normals)[None]]
     if net.uses_context:
         if scene.context is None:
-            raise BundleImportError(f"{scene.label}: the network takes object context; the scene "
-                               "has none")
+            raise BundleImportError(f"{scene.label}: the network takes object context; the "
+                                    "scene has none")
         inputs.append(torch.from_numpy(np.asarray(scene.context, np.float32))[None])
     return inputs
 
@@ -184,7 +184,8 @@ def _assign_linears(net: GraspNet, graph: list[_GraphLinear], inits: dict[str, n
     by_name = {g.weight_name: g for g in graph}
     named = [n for n in order if f"{n}.weight" in by_name]
     unnamed_torch = [n for n in order if f"{n}.weight" not in by_name]
-    unnamed_graph = [g for g in graph if g.weight_name not in {f"{n}.weight" for n in named}]
+    named_weights = {f"{n}.weight" for n in named}
+    unnamed_graph = [g for g in graph if g.weight_name not in named_weights]
     if len(unnamed_torch) != len(unnamed_graph):
         raise BundleImportError(
             f"the graph applies {len(unnamed_graph)} unnamed weight matrices, the network has "
@@ -196,22 +197,24 @@ def _assign_linears(net: GraspNet, graph: list[_GraphLinear], inits: dict[str, n
         linear = modules[name]
         assert isinstance(linear, nn.Linear)
         if tuple(linear.weight.shape) != found.weight.shape:
-            raise BundleImportError(f"{name}.weight is {tuple(linear.weight.shape)}; the graph's "
-                               f"{found.weight_name} ({found.node}) is {found.weight.shape}")
+            raise BundleImportError(f"{name}.weight is {tuple(linear.weight.shape)}; the "
+                                    f"graph's {found.weight_name} ({found.node}) is "
+                                    f"{found.weight.shape}")
         with torch.no_grad():
             linear.weight.copy_(torch.from_numpy(found.weight))
         if linear.bias is not None:
             bias = found.bias if found.bias is not None else inits.get(f"{name}.bias")
             if bias is None or bias.shape != tuple(linear.bias.shape):
-                raise BundleImportError(f"{name}.bias: no bias of shape {tuple(linear.bias.shape)} "
-                                   f"in the graph after {found.node}")
+                raise BundleImportError(f"{name}.bias: no bias of shape "
+                                        f"{tuple(linear.bias.shape)} in the graph after "
+                                        f"{found.node}")
             with torch.no_grad():
                 linear.bias.copy_(torch.from_numpy(np.array(bias)))
         elif found.bias is not None:
             norm = _folded_norm_name(name)
             if norm is None or not isinstance(modules.get(norm), nn.BatchNorm1d):
-                raise BundleImportError(f"the graph adds a bias after {name}, which has no norm "
-                                   "to carry it")
+                raise BundleImportError(f"the graph adds a bias after {name}, which has no "
+                                        "norm to carry it")
             folded[norm] = found.bias
     return folded
 
@@ -467,6 +470,17 @@ def reexport_bundle(model_dir: str | Path, out_dir: str | Path,
     card_path.write_text(carry_card_sections(old_card, card_path.read_text(encoding="utf-8")),
                          encoding="utf-8")
     return manifest
+
+
+def calibration_and_parity(model_dir: str | Path, data_root: str | Path | None, split: str,
+                           calibration: int, parity: int
+                           ) -> tuple[list[ParityScene], list[ParityScene], str]:
+    """``calibration`` scenes and ``parity`` further ones for importing ``model_dir``, from
+    ``data_root``/``split`` (or synthetic clouds; a small split lends its calibration
+    scenes to parity), and where they came from."""
+    scenes, source = calibration_scenes(data_root, split, calibration + parity,
+                                        read_network_shape(model_dir))
+    return scenes[:calibration], scenes[calibration:] or scenes[:parity], source
 
 
 def read_network_shape(model_dir: str | Path) -> int:

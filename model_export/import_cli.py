@@ -46,9 +46,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     """0 when the checkpoint was written, 1 when the bundle could not be imported."""
     from model_export.import_bundle import (
-        calibration_scenes,
+        calibration_and_parity,
         import_bundle,
-        read_network_shape,
         write_checkpoint,
     )
 
@@ -56,12 +55,8 @@ def run(args: argparse.Namespace) -> int:
         print("--calibration-scenes and --parity-scenes must be at least 1", file=sys.stderr)
         return 2
     try:
-        num_points = read_network_shape(args.model)
-        scenes, source = calibration_scenes(args.data, args.split,
-                                            args.calibration_scenes + args.parity_scenes,
-                                            num_points)
-        calibration = scenes[:args.calibration_scenes]
-        parity = scenes[args.calibration_scenes:] or scenes[:args.parity_scenes]
+        calibration, parity, source = calibration_and_parity(
+            args.model, args.data, args.split, args.calibration_scenes, args.parity_scenes)
         result = import_bundle(args.model, calibration, parity, parity_source=source)
     except ExportError as exc:
         print(f"import failed, nothing written: {exc}", file=sys.stderr)

@@ -185,7 +185,8 @@ def initialise_from(module: GraspTrainModule, path: str | Path, cfg: TrainConfig
     """
     from model_export.import_bundle import NET_PREFIX, is_bundle
 
-    if is_bundle(path):
+    bundle = is_bundle(path)
+    if bundle:
         if cfg is None:
             raise ValueError(f"init_from {path}: a model bundle needs the run's config")
         saved = _bundle_state(path, cfg)
@@ -193,7 +194,7 @@ def initialise_from(module: GraspTrainModule, path: str | Path, cfg: TrainConfig
         saved = torch.load(path, map_location="cpu", weights_only=False)["model"]
     own = module.state_dict()
     matching = {k: v for k, v in saved.items() if k in own and own[k].shape == v.shape}
-    if is_bundle(path):
+    if bundle:
         differ = [k for k in own if k.startswith(NET_PREFIX) and k not in matching]
         if differ:
             raise ValueError(f"init_from {path}: the run's network differs from the bundle's "

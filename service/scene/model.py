@@ -481,10 +481,9 @@ def _components(grid: _Grid, roi: np.ndarray, params: SceneParams, focal: float)
                 pair &= hole[m]
             # Distances only for the few pairs with a hole between them.
             ia, ib = ids[a][pair], ids[b][pair]
-            pa, pb = grid.points.reshape(-1, 3)[ia], grid.points.reshape(-1, 3)[ib]
             with np.errstate(invalid="ignore"):
-                near = _distance(pb, pa) <= k * np.minimum(link.reshape(-1)[ia],
-                                                           link.reshape(-1)[ib])
+                near = _distance(points[ib], points[ia]) <= k * np.minimum(link_flat[ia],
+                                                                           link_flat[ib])
             rows.append(ia[near])
             cols.append(ib[near])
     r, c = np.concatenate(rows), np.concatenate(cols)

@@ -339,6 +339,17 @@ def seal_spacing_radius(cup_radius_m: float, params: SuctionModelParams) -> floa
     return math.hypot(cup_radius_m + params.ring_band_m, params.seal_height_window * cup_radius_m)
 
 
+def seal_query_radius_m(spacing: np.ndarray | None, cup_radius_m: float,
+                        params: SuctionModelParams) -> float:
+    """The radius ``seal_scores`` gathers a surface at, given the sample spacing it reads
+    at its contacts (``seal_spacing_radius``): the ring's widest band within the height
+    window."""
+    band = params.ring_band_m
+    if spacing is not None and len(spacing):
+        band = max(band, params.spacing_band_factor * float(np.max(spacing)))
+    return math.hypot(cup_radius_m + band, params.seal_height_window * cup_radius_m)
+
+
 def pair_counts(owner: np.ndarray, num: int) -> np.ndarray | None:
     """Pairs per centre (num,) where ``owner`` ascends (the order every
     ``Surface.neighbourhoods`` gather here returns), else None: what ``per_pair`` needs to
@@ -390,7 +401,7 @@ def seal_scores(
         spacing = np.asarray(spacing, dtype=np.float64)
         band = np.maximum(params.ring_band_m, params.spacing_band_factor * spacing)
         max_gap = np.floor(params.spacing_gap_factor * spacing / bin_arc).astype(np.int64)
-    query_radius = math.hypot(r + float(band.max()), height_window)
+    query_radius = seal_query_radius_m(spacing, r, params)
     owner, points = surface.neighbourhoods(contacts, query_radius)
     counts = pair_counts(owner, num)
     d = np.asarray(points, dtype=np.float64) - per_pair(contacts, owner, counts)

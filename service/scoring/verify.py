@@ -41,6 +41,7 @@ from service.scoring.suction import (
     Surface,
     collision_mask,
     per_pair,
+    seal_query_radius_m,
     seal_scores,
     seal_spacing_radius,
     suction_frames,
@@ -134,7 +135,7 @@ class GatheredSurface:
         contacts = np.asarray(contacts_m, dtype=np.float64)
         spacing_radius = seal_spacing_radius(cup_radius_m, params)
         spacing = surface.sample_spacing_m(contacts, spacing_radius)
-        gathered = cls(surface, contacts, _seal_radius(spacing, cup_radius_m, params))
+        gathered = cls(surface, contacts, seal_query_radius_m(spacing, cup_radius_m, params))
         gathered._spacings[spacing_radius] = spacing
         return gathered
 
@@ -144,20 +145,12 @@ class GatheredSurface:
         return self.surface.sample_spacing_m(centres_m, radius_m)
 
 
-def _seal_radius(spacing: np.ndarray | None, cup_radius_m: float,
-                 params: SuctionModelParams) -> float:
-    band = params.ring_band_m
-    if spacing is not None and len(spacing):
-        band = max(band, params.spacing_band_factor * float(np.max(spacing)))
-    return math.hypot(cup_radius_m + band, params.seal_height_window * cup_radius_m)
-
-
 def seal_query_radius(
     surface: Surface, contacts_m: np.ndarray, cup_radius_m: float, params: SuctionModelParams
 ) -> float:
     """The largest radius ``seal_scores`` will query ``surface`` with at these contacts."""
     spacing = surface.sample_spacing_m(contacts_m, seal_spacing_radius(cup_radius_m, params))
-    return _seal_radius(spacing, cup_radius_m, params)
+    return seal_query_radius_m(spacing, cup_radius_m, params)
 
 
 def footprint_normals(

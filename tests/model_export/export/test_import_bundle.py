@@ -60,10 +60,6 @@ def small_bundle(small_checkpoint, tmp_path_factory):
     return out
 
 
-def _copy_bundle(source, target):
-    shutil.copytree(source, target)
-
-
 @pytest.fixture(scope="module")
 def bundled():
     directory = bundled_model_dir()
@@ -118,7 +114,7 @@ def test_re_created_norms_carry_real_statistics_so_training_starts_from_the_mode
 def test_an_exported_checkpoint_comes_back_as_the_same_function(small_checkpoint, small_bundle,
                                                                 tmp_path):
     original, cfg, _ = load_checkpoint_network(small_checkpoint)
-    _copy_bundle(small_bundle, tmp_path / "bundle")
+    shutil.copytree(small_bundle, tmp_path / "bundle")
     scenes = synthetic_scenes(cfg.backbone.num_points, 6, seed=5)
     result = import_bundle(tmp_path / "bundle", scenes)
     assert result.config == cfg
@@ -136,7 +132,7 @@ def test_an_exported_checkpoint_comes_back_as_the_same_function(small_checkpoint
 
 
 def test_a_manifest_that_does_not_describe_its_graph_is_refused(small_bundle, tmp_path):
-    _copy_bundle(small_bundle, tmp_path / "bundle")
+    shutil.copytree(small_bundle, tmp_path / "bundle")
     path = tmp_path / "bundle" / MANIFEST_FILE
     manifest = json.loads(path.read_text())
     config = manifest["training_config"]
@@ -151,7 +147,7 @@ def test_a_manifest_that_does_not_describe_its_graph_is_refused(small_bundle, tm
 def test_init_from_a_bundle_starts_the_run_at_the_bundled_network(small_checkpoint, small_bundle,
                                                                   tmp_path):
     original, cfg, _ = load_checkpoint_network(small_checkpoint)
-    _copy_bundle(small_bundle, tmp_path / "bundle")
+    shutil.copytree(small_bundle, tmp_path / "bundle")
     run = cfg.model_copy(update={"data": cfg.data.model_copy(update={"kind": "procedural"}),
                                  "init_from": str(tmp_path / "bundle")})
     module = GraspTrainModule(run)
@@ -170,7 +166,7 @@ def test_init_from_a_bundle_starts_the_run_at_the_bundled_network(small_checkpoi
 
 
 def test_cli_writes_a_checkpoint_and_names_what_went_wrong(small_bundle, tmp_path, capsys):
-    _copy_bundle(small_bundle, tmp_path / "bundle")
+    shutil.copytree(small_bundle, tmp_path / "bundle")
     out = tmp_path / "ck" / "imported.pt"
     assert main(["--model", str(tmp_path / "bundle"), "--out", str(out),
                  "--calibration-scenes", "4", "--parity-scenes", "2"]) == 0
@@ -186,7 +182,7 @@ def test_cli_writes_a_checkpoint_and_names_what_went_wrong(small_bundle, tmp_pat
 
 
 def test_a_bundle_exported_again_keeps_its_facts_sections_and_answers(small_bundle, tmp_path):
-    _copy_bundle(small_bundle, tmp_path / "bundle")
+    shutil.copytree(small_bundle, tmp_path / "bundle")
     first = read_manifest(tmp_path / "bundle")
     card = tmp_path / "bundle" / "MODEL_CARD.md"
     extra = "## Field notes\n\nMeasured on the cell: fine.\n"
@@ -213,7 +209,7 @@ def test_a_bundle_exported_again_keeps_its_facts_sections_and_answers(small_bund
 
 
 def test_export_cli_refuses_to_overwrite_the_bundle_it_reads(small_bundle, tmp_path, capsys):
-    _copy_bundle(small_bundle, tmp_path / "bundle")
+    shutil.copytree(small_bundle, tmp_path / "bundle")
     assert export_main(["--bundle", str(tmp_path / "bundle"), "--out",
                         str(tmp_path / "bundle")]) == 1
     assert "--out must differ from --bundle" in capsys.readouterr().err
