@@ -221,14 +221,17 @@ def backproject(
     if mask is not None:
         valid &= np.asarray(mask, dtype=bool)[::k, ::k]
     flat = np.flatnonzero(valid)
-    z = sub[valid].astype(np.float32, copy=False)
-    u = (flat % sub.shape[1]) * k
-    v = (flat // sub.shape[1]) * k
-    rays = pixel_rays(intrinsics)
-    points_cam_m = (rays.reshape(-1, 3)[flat] if k == 1 else rays[v, u]) * z[:, None]
+    z = np.ascontiguousarray(sub).reshape(-1)[flat].astype(np.float32, copy=False)
+    # Column by column from the cached strided ray planes (z of a ray is 1): 1-D takes
+    # into contiguous arrays instead of a 2-D fancy index of the (H, W, 3) rays.
+    rays_x, rays_y = ray_planes(intrinsics, k)
+    points_cam_m = np.empty((len(flat), 3), dtype=np.float32)
+    np.multiply(rays_x[flat], z, out=points_cam_m[:, 0])
+    np.multiply(rays_y[flat], z, out=points_cam_m[:, 1])
+    points_cam_m[:, 2] = z
     pixels_uv = np.empty((len(flat), 2), dtype=np.float32)
-    pixels_uv[:, 0] = u
-    pixels_uv[:, 1] = v
+    pixels_uv[:, 0] = (flat % sub.shape[1]) * k
+    pixels_uv[:, 1] = (flat // sub.shape[1]) * k
     return points_cam_m, pixels_uv
 
 

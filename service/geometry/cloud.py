@@ -44,6 +44,10 @@ def voxel_downsample(points_m: np.ndarray, voxel_size_m: float) -> np.ndarray:
     Returns:
         (K,) int64 indices into ``points_m``, ascending (so the input order, e.g. the
         row-major pixel order of a back-projected image, is kept).
+
+    The distance to the centre is compared at ``_CENTRE_RANK_LEVELS`` levels; of points
+    equally near it the first in the input wins, so the choice is the same on every
+    machine (an unstable sort's tie order is not).
     """
     num = points_m.shape[0]
     if num == 0 or voxel_size_m <= 0:
@@ -53,23 +57,39 @@ def voxel_downsample(points_m: np.ndarray, voxel_size_m: float) -> np.ndarray:
     keys = np.zeros(num, dtype=np.int64)
     dist_sq = np.zeros(num, dtype=np.float64)
     for axis in range(3):
-        scaled = np.ascontiguousarray(points_m[:, axis], dtype=np.float64) / voxel_size_m
+        scaled = np.true_divide(points_m[:, axis], voxel_size_m, dtype=np.float64)
         cell = np.floor(scaled)
-        frac = scaled - cell - 0.5
-        dist_sq += frac * frac
+        scaled -= cell
+        scaled -= 0.5
+        scaled *= scaled
+        dist_sq += scaled
         cell_int = cell.astype(np.int64)
-        low = cell_int.min()
+        low, high = int(cell_int.min()), int(cell_int.max())
         cell_int -= low
-        keys = keys * (int(cell_int.max()) + 1) + cell_int
+        keys *= high - low + 1
+        keys += cell_int
     # Squared distance to the voxel centre is in [0, 0.75] voxel units; quantised, it
-    # breaks ties inside a voxel in the same integer sort that groups the voxels.
+    # and then the input position break ties inside a voxel, all packed into one integer
+    # whose plain sort (several times faster than an argsort) groups the voxels.
     rank = (dist_sq * (_CENTRE_RANK_LEVELS / 0.75)).astype(np.int64)
-    if int(keys.max()) >= np.iinfo(np.int64).max // (_CENTRE_RANK_LEVELS + 1):
-        raise ValueError("cloud too large for this voxel size")
-    order = np.argsort(keys * (_CENTRE_RANK_LEVELS + 1) + rank)
-    sorted_keys = keys[order]
-    first = np.r_[True, sorted_keys[1:] != sorted_keys[:-1]]
-    return np.sort(order[first])
+    per_voxel = (_CENTRE_RANK_LEVELS + 1) * num
+    if int(keys.max()) >= np.iinfo(np.int64).max // per_voxel:
+        order = np.lexsort((np.arange(num), rank, keys))
+        sorted_keys = keys[order]
+        first = np.r_[True, sorted_keys[1:] != sorted_keys[:-1]]
+        rows = order[first]
+    else:
+        keys *= _CENTRE_RANK_LEVELS + 1
+        keys += rank
+        keys *= num
+        keys += np.arange(num)
+        packed = np.sort(keys)
+        sorted_keys = packed // per_voxel
+        first = np.r_[True, sorted_keys[1:] != sorted_keys[:-1]]
+        rows = packed[first] % num
+    keep = np.zeros(num, dtype=bool)
+    keep[rows] = True
+    return np.flatnonzero(keep)
 
 
 def _o3d_cloud(points_m: np.ndarray) -> o3d.geometry.PointCloud:

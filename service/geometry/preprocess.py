@@ -238,8 +238,10 @@ def preprocess(
             points_cam, params.outlier_radius_m, params.outlier_min_neighbors
         )
     else:
-        inlier = np.ones(len(points_cam), dtype=bool)
-    points_cam, points_base, pixels_uv = points_cam[inlier], points_base[inlier], pixels_uv[inlier]
+        inlier = None
+    if inlier is not None:
+        points_cam, points_base = points_cam[inlier], points_base[inlier]
+        pixels_uv = pixels_uv[inlier]
     support_normal = None
     if params.support_removal_m > 0 and len(points_cam) >= 3:
         up_cam = None if is_identity(T) else T[:3, :3].T @ np.array([0.0, 0.0, 1.0])

@@ -36,6 +36,20 @@ def test_voxel_downsample_keeps_the_real_point_nearest_each_voxel_centre() -> No
         assert dist[idx] <= dist[same].min() + 2e-3  # rank is quantised to 1/1023
 
 
+def test_voxel_downsample_breaks_ties_by_input_order() -> None:
+    # Points equally near their voxel's centre: the first of them in the input wins,
+    # whatever the order, and the packed sort and its lexsort fallback agree.
+    base = np.array([[0.0025, 0.0025, 0.5025]])
+    offsets = np.array([[0.001, 0.0, 0.0], [-0.001, 0.0, 0.0], [0.0, 0.001, 0.0],
+                        [0.0, 0.0, -0.001], [0.002, 0.002, 0.002]])
+    points = base + offsets
+    for perm in ([0, 1, 2, 3, 4], [3, 2, 1, 0, 4], [4, 2, 0, 3, 1]):
+        keep = voxel_downsample(points[perm], 0.005)
+        assert keep.tolist() == [perm.index(min(range(4), key=perm.index))]
+    far = np.concatenate([points, [[4000.0, -3000.0, 2000.0]]])
+    assert voxel_downsample(far, 0.005).tolist() == [0, 5]
+
+
 def test_voxel_size_zero_keeps_everything() -> None:
     points = np.random.default_rng(1).normal(size=(10, 3))
     np.testing.assert_array_equal(voxel_downsample(points, 0.0), np.arange(10))
