@@ -31,7 +31,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from functools import cached_property
+from functools import cached_property, lru_cache
 
 import numpy as np
 from scipy import ndimage
@@ -39,7 +39,7 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import ConvexHull, QhullError
 
-from service.geometry.camera import pixel_rays
+from service.geometry.camera import CameraIntrinsics, pixel_rays
 from service.geometry.plane import Plane, fit_plane_lstsq
 from service.geometry.preprocess import Cloud
 from service.geometry.transform import transform_points
@@ -260,6 +260,14 @@ def grid_stride(width: int, params: SceneParams) -> int:
     return max(1, int(round(params.stride_px_at_640 * width / 640.0)))
 
 
+@lru_cache(maxsize=8)
+def _grid_rays(intrinsics: CameraIntrinsics, stride: int) -> np.ndarray:
+    """``pixel_rays`` at every ``stride``-th pixel, a contiguous read-only float64 copy."""
+    rays = np.ascontiguousarray(pixel_rays(intrinsics)[::stride, ::stride], dtype=np.float64)
+    rays.setflags(write=False)
+    return rays
+
+
 def _grid(cloud: Cloud, params: SceneParams) -> _Grid:
     assert cloud.depth_m is not None and cloud.intrinsics is not None
     s = grid_stride(cloud.intrinsics.width, params)
@@ -267,21 +275,30 @@ def _grid(cloud: Cloud, params: SceneParams) -> _Grid:
     valid = (np.asarray(cloud.valid_mask)[::s, ::s] if cloud.valid_mask is not None
              else np.isfinite(depth) & (depth > 0))
     z = np.where(valid, depth, np.nan)
-    points = pixel_rays(cloud.intrinsics)[::s, ::s].astype(np.float64) * z[..., None]
-    pad = np.pad(points, ((1, 1), (1, 1), (0, 0)), constant_values=np.nan)
-    zpad = np.pad(z, 1, constant_values=np.nan)
-    dx = pad[1:-1, 2:] - pad[1:-1, :-2]
-    dy = pad[2:, 1:-1] - pad[:-2, 1:-1]
+    points = _grid_rays(cloud.intrinsics, s) * z[..., None]
+    h, w = z.shape
+    # Central differences; NaN on the border, where a neighbour is missing.
+    dx = np.full((h, w, 3), np.nan)
+    dx[:, 1:-1] = points[:, 2:] - points[:, :-2]
+    dy = np.full((h, w, 3), np.nan)
+    dy[1:-1] = points[2:] - points[:-2]
     normals = np.cross(dx, dy)
+    # Per component, not reductions over a last axis of length 3 (several times slower).
+    n0, n1, n2 = normals[..., 0], normals[..., 1], normals[..., 2]
     with np.errstate(invalid="ignore"):
-        ok = np.all(np.isfinite(normals), axis=-1)
-        for nz in (zpad[1:-1, 2:], zpad[1:-1, :-2], zpad[2:, 1:-1], zpad[:-2, 1:-1]):
-            ok &= np.abs(nz - z) <= params.discontinuity_m
-    norm = np.linalg.norm(np.where(ok[..., None], normals, 0.0), axis=-1)
+        ok = np.isfinite(n0) & np.isfinite(n1) & np.isfinite(n2)
+        step = np.abs(z[:, 1:] - z[:, :-1]) <= params.discontinuity_m
+        ok[:, :-1] &= step
+        ok[:, 1:] &= step
+        step = np.abs(z[1:] - z[:-1]) <= params.discontinuity_m
+        ok[:-1] &= step
+        ok[1:] &= step
+    normals[~ok] = 0.0
+    norm = np.sqrt(n0 * n0 + n1 * n1 + n2 * n2)
     ok &= norm > 0
-    normals = np.where(ok[..., None], normals / np.where(norm > 0, norm, 1.0)[..., None], 0.0)
-    flip = np.einsum("hwi,hwi->hw", normals, np.nan_to_num(points)) > 0
-    normals *= np.where(flip, -1.0, 1.0)[..., None]
+    normals /= np.where(ok, norm, 1.0)[..., None]
+    seen = np.nan_to_num(points)
+    normals[n0 * seen[..., 0] + n1 * seen[..., 1] + n2 * seen[..., 2] > 0] *= -1.0
     return _Grid(points, valid, normals, ok, s)
 
 
@@ -878,17 +895,26 @@ def build_scene(cloud: Cloud, params: SceneParams | None = None) -> Scene:
         row_labels[in_roi] = probe.instance_at_pixels(cloud.pixels_uv[in_roi])
     rows_sorted = np.argsort(row_labels, kind="stable")
     bounds = np.searchsorted(row_labels[rows_sorted], np.arange(num + 1))
+    # Per instance, the span of its cells across up and its top: one sort by label.
+    spans = np.zeros((num, 3))
+    if num and np.any(on):
+        by_label = np.flatnonzero(on)[np.argsort(lab_flat[on], kind="stable")]
+        labels_sorted = lab_flat[by_label]
+        starts = np.flatnonzero(np.r_[True, labels_sorted[1:] != labels_sorted[:-1]])
+        present = labels_sorted[starts]
+        for axis in range(2):
+            values = np.ascontiguousarray(local[by_label, axis])
+            spans[present, axis] = (np.maximum.reduceat(values, starts)
+                                    - np.minimum.reduceat(values, starts))
+        spans[present, 2] = np.maximum.reduceat(heights.reshape(-1)[by_label], starts)
     instances = []
     for k in range(num):
-        sel = lab_flat == k
-        ext_xy = np.ptp(local[sel, :2], axis=0) if sel.any() else np.zeros(2)
-        top = float(np.max(heights.reshape(-1)[sel])) if sel.any() else 0.0
         instances.append(Instance(
             id=k,
             rows=rows_sorted[bounds[k]:bounds[k + 1]].astype(np.int64),
             com_cam_m=com_cam[k].astype(np.float64),
             com_base_m=np.asarray(com_base[k], dtype=np.float64),
-            extent_m=np.array([ext_xy[0], ext_xy[1], top]),
+            extent_m=spans[k].copy(),
             cut_by_border=bool(cut[k]),
             num_cells=int(cells[k]),
             hole_fraction=float(holes[k] / max(cells[k], 1)),
