@@ -167,17 +167,17 @@ class Predictor:
             num_points = int(result.num_points)
             warnings.extend(getattr(result, "warnings", ()) or ())
             start = time.perf_counter()
-            cup_radius = params.cup_radius_m or getattr(policy, "cup_radius_m", None)
+            cup_radius = float(params.cup_radius_m or getattr(policy, "cup_radius_m", None)
+                               or DEFAULT_CUP_RADIUS_M)
             verified = verify_candidates(
                 cloud, scene, np.asarray(result.indices), np.asarray(result.scores),
-                getattr(result, "normals_cam", None),
-                float(cup_radius or DEFAULT_CUP_RADIUS_M), self.verify_params,
+                getattr(result, "normals_cam", None), cup_radius, self.verify_params,
                 exclude=params.exclude,
             )
             warnings.extend(verified.warnings)
             timings["verify"] = _ms(start)
             start = time.perf_counter()
-            grasps = self._postprocess(cloud, verified, params, warnings)
+            grasps = self._postprocess(cloud, verified, params, warnings, cup_radius)
             timings["postprocess"] = _ms(start)
         timings.setdefault("inference", 0.0)
         timings.setdefault("postprocess", 0.0)
@@ -260,7 +260,7 @@ class Predictor:
 
     def _postprocess(
         self, cloud: Cloud, verified: VerifiedCandidates, params: PredictParams,
-        warnings: list[str],
+        warnings: list[str], cup_radius_m: float,
     ) -> list[GraspResult]:
         if len(verified) == 0:
             warnings.append(WARN_NO_GRASPS)
@@ -270,10 +270,14 @@ class Predictor:
         normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
         positions = transform_points(cloud.T_base_cam, verified.positions_cam_m)
         approaches = -normals
+        # Without the request's min_separation no two grasps are closer than the cup's
+        # radius: the second would seal on much the same surface as the first, so it is
+        # no fallback for it (0 turns the thinning off).
         order = rank_grasps(
             positions, approaches, scores,
             top_k=params.top_k,
-            min_separation_m=params.min_separation_m,
+            min_separation_m=(cup_radius_m if params.min_separation_m is None
+                              else params.min_separation_m),
             exclude=params.exclude,
             max_approach_angle_deg=params.max_approach_angle_deg,
             approach_axis=params.approach_axis_base,

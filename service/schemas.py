@@ -181,7 +181,9 @@ class PredictOptions(_Request):
         default=None, description="[near, far] metres along the optical axis."
     )
     min_separation: float | None = Field(
-        default=None, ge=0.0, le=10.0, description="Metres between any two returned grasps."
+        default=None, ge=0.0, le=10.0,
+        description="Metres between any two returned grasps (absent: the cup's radius, "
+        "so that no fallback seals on the same spot as an earlier grasp; 0: no thinning)."
     )
     exclude: list[ExcludeRegion] = Field(default_factory=list, max_length=1000)
     max_approach_angle_deg: float | None = Field(default=None, ge=0.0, le=180.0)

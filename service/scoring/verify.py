@@ -286,6 +286,58 @@ def _best_tries(obstacles: Surface | None, contacts: np.ndarray, normals: np.nda
     return best, hits
 
 
+def _final_scores(quality: np.ndarray, prior: np.ndarray, params: VerifyParams) -> np.ndarray:
+    """``quality ** (1 - prior_weight) * prior ** prior_weight``. A floor under the
+    quality keeps the prior's order where nothing verifies (a real frame full of holes,
+    where every ring has a gap): the score stays near zero."""
+    w = params.prior_weight
+    return np.maximum(quality, params.quality_floor) ** (1.0 - w) * prior ** w
+
+
+#: Rounds of ``_distinct_best_tries``: candidates that still share a spot after them keep
+#: it (the ranking's separation then returns one of them).
+DISTINCT_ROUNDS = 4
+
+
+def _distinct_best_tries(obstacles: Surface | None, contacts: np.ndarray, normals: np.ndarray,
+                         owner: np.ndarray, free_quality: np.ndarray, prior: np.ndarray,
+                         cup_radius_m: float, params: VerifyParams
+                         ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``_best_tries``, then, best final score first, a verified candidate whose best try
+    lies within a cup's radius of a better candidate's gives up the tries there and takes
+    its best remaining one: refined candidates converge on the best spot near them, and
+    copies of one grasp are no fallback for each other. Returns (best try (K,),
+    collision (T,), the tries' qualities with the given-up ones 0 (T,))."""
+    best, hits = _best_tries(obstacles, contacts, normals, owner, free_quality,
+                             cup_radius_m, params.suction)
+    free = np.asarray(free_quality, dtype=np.float64).copy()
+    reach_sq = cup_radius_m * cup_radius_m
+    for _ in range(DISTINCT_ROUNDS):
+        quality = free[best] * (1.0 - hits[best])
+        claimed: list[np.ndarray] = []
+        losers = []
+        for k in np.argsort(-_final_scores(quality, prior, params), kind="stable"):
+            if quality[k] <= 0:
+                continue
+            spot = contacts[best[k]]
+            if claimed and np.min(np.sum((np.asarray(claimed) - spot) ** 2, axis=1)) < reach_sq:
+                losers.append(k)
+            else:
+                claimed.append(spot)
+        if not losers:
+            break
+        losers_sorted = np.sort(np.asarray(losers, dtype=np.int64))
+        tries = np.flatnonzero(np.isin(owner, losers_sorted))
+        d = contacts[tries][:, None, :] - np.asarray(claimed)[None]
+        free[tries[np.min(np.einsum("tci,tci->tc", d, d), axis=1) < reach_sq]] = 0.0
+        sub_best, sub_hits = _best_tries(obstacles, contacts[tries], normals[tries],
+                                         np.searchsorted(losers_sorted, owner[tries]),
+                                         free[tries], cup_radius_m, params.suction)
+        hits[tries] = np.maximum(hits[tries], sub_hits)
+        best[losers_sorted] = tries[sub_best]
+    return best, hits, free
+
+
 def _tangent_offsets(normals: np.ndarray, towards: np.ndarray, radius_m: float,
                      ring_points: int) -> np.ndarray:
     """(M, P, 3) offsets in each contact's tangent plane: zero, a ring at 2/3 of the
@@ -325,11 +377,24 @@ def _surface_at(depth_m: np.ndarray, rays: np.ndarray, intrinsics: CameraIntrins
     return pts, np.stack([u, v], axis=1).astype(np.float64), ok
 
 
+def _best_per_cell(points_m: np.ndarray, prior: np.ndarray, cell_m: float) -> np.ndarray:
+    """Positions (ascending) of the highest-prior point in each cubic cell of edge
+    ``cell_m`` (the first on ties): candidates a cup's width apart instead of a crowd
+    around one peak of the prior."""
+    cell = np.floor(np.asarray(points_m, dtype=np.float64) / cell_m).astype(np.int64)
+    order = np.lexsort((np.arange(len(prior)), -prior, cell[:, 2], cell[:, 1], cell[:, 0]))
+    c = cell[order]
+    first = np.r_[True, np.any(c[1:] != c[:-1], axis=1)]
+    return np.sort(order[first])
+
+
 def _select(cloud: Cloud, scene: Scene, rows: np.ndarray, prior: np.ndarray,
-            params: VerifyParams) -> np.ndarray:
-    """Positions in ``rows`` to verify: best prior first, at most ``per_instance_cap``
-    per instance, ``num_verified`` in all; then the centre proposals."""
-    order = np.argsort(-prior, kind="stable")
+            params: VerifyParams, cell_m: float) -> np.ndarray:
+    """Positions in ``rows`` to verify: the best prior of each ``cell_m`` cell, best
+    first, at most ``per_instance_cap`` per instance, ``num_verified`` in all; then the
+    centre proposals."""
+    spread = _best_per_cell(cloud.points_cam_m[rows], prior, cell_m)
+    order = spread[np.argsort(-prior[spread], kind="stable")]
     inst = scene.instance_labels[rows[order]]
     # Rank of each candidate within its instance, in prior order.
     by_inst = np.lexsort((np.arange(len(order)), inst))
@@ -397,7 +462,8 @@ def verify_candidates(
             rows, prior = rows[keep], prior[keep]
             if normals_cam is not None:
                 normals_cam = np.asarray(normals_cam)[keep]
-    pick = _select(cloud, scene, rows, prior, params) if len(rows) else np.zeros(0, np.int64)
+    pick = (_select(cloud, scene, rows, prior, params, cup_radius_m) if len(rows)
+            else np.zeros(0, np.int64))
     rows, prior = rows[pick], prior[pick]
     num = len(rows)
     if num == 0:
@@ -431,15 +497,13 @@ def verify_candidates(
     normals, sc = score_observed(surface, None, scene, pts[idx], instance[owner[idx]],
                                  cup_radius_m, params.suction, collision="none")
     # Best try per candidate: highest quality, the earliest (the candidate itself) on
-    # ties; the collision is checked only on the tries that could be it.
-    best, hits = _best_tries(scene.obstacles, pts[idx], normals, owner[idx], sc.quality,
-                             cup_radius_m, params.suction)
+    # ties; the collision is checked only on the tries that could be it; no two
+    # candidates on the same spot.
+    best, hits, free = _distinct_best_tries(scene.obstacles, pts[idx], normals, owner[idx],
+                                            sc.quality, prior, cup_radius_m, params)
     assert len(best) == num
-    quality = sc.quality[best] * (1.0 - hits[best])
-    w = params.prior_weight
-    # A floor under the quality keeps the prior's order where nothing verifies (a real
-    # frame full of holes, where every ring has a gap): the score stays near zero.
-    scores = np.maximum(quality, params.quality_floor) ** (1.0 - w) * prior ** w
+    quality = free[best] * (1.0 - hits[best])
+    scores = _final_scores(quality, prior, params)
     keep = quality > 0
     if params.drop_unverified and keep.any() and not keep.all():
         # Some candidate verifies: those that do not (no seal, a hopeless wrench, the cup

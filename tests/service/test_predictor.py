@@ -117,6 +117,20 @@ def test_exclude_and_min_separation_shape_the_fallback_list(predictor: Predictor
     assert np.all(d[~np.eye(len(pos), dtype=bool)] >= 0.04)
 
 
+def test_the_fallback_list_is_distinct_spots_a_cup_apart(predictor: Predictor) -> None:
+    # Refined candidates converge on the best spot near them; each verified one keeps a
+    # spot of its own, and without min_separation no two are closer than the cup.
+    for cup in (0.01, 0.02):
+        grasps = predictor.predict(BOX_ONLY, INTR, T_BASE_CAM,
+                                   PredictParams(top_k=20, cup_radius_m=cup)).grasps
+        pos = np.array([g.position_m for g in grasps])
+        d = np.linalg.norm(pos[:, None] - pos[None], axis=2)
+        assert len(grasps) >= 5 and d[~np.eye(len(pos), dtype=bool)].min() >= cup
+        assert all(on_box_top(p) for p in pos)
+        scores = [g.score for g in grasps]
+        assert scores == sorted(scores, reverse=True)
+
+
 def test_request_cup_radius_reaches_the_analytic_policy(predictor: Predictor) -> None:
     small = predictor.predict(DEPTH, INTR, T_BASE_CAM, PredictParams(cup_radius_m=0.01))
     large = predictor.predict(DEPTH, INTR, T_BASE_CAM, PredictParams(cup_radius_m=0.03))
