@@ -303,38 +303,39 @@ def _distinct_best_tries(obstacles: Surface | None, contacts: np.ndarray, normal
                          owner: np.ndarray, free_quality: np.ndarray, prior: np.ndarray,
                          cup_radius_m: float, params: VerifyParams
                          ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``_best_tries``, then, best final score first, a verified candidate whose best try
-    lies within a cup's radius of a better candidate's gives up the tries there and takes
-    its best remaining one: refined candidates converge on the best spot near them, and
-    copies of one grasp are no fallback for each other. Returns (best try (K,),
-    collision (T,), the tries' qualities with the given-up ones 0 (T,))."""
-    best, hits = _best_tries(obstacles, contacts, normals, owner, free_quality,
-                             cup_radius_m, params.suction)
+    """``_best_tries`` on qualities where, best final score first, a verified candidate
+    whose best try lies within a cup's radius of a better candidate's has given up the
+    tries there (refined candidates converge on the best spot near them, and copies of
+    one grasp are no fallback for each other). The spots are shared out on the
+    collision-free qualities, a few rounds, before the one collision pass. Returns (best
+    try (K,), collision (T,), the tries' qualities with the given-up ones 0 (T,))."""
     free = np.asarray(free_quality, dtype=np.float64).copy()
+    num = int(owner.max()) + 1 if len(owner) else 0
     reach_sq = cup_radius_m * cup_radius_m
     for _ in range(DISTINCT_ROUNDS):
-        quality = free[best] * (1.0 - hits[best])
-        claimed: list[np.ndarray] = []
-        losers = []
+        # Each candidate's best try on these qualities (the earliest on ties).
+        order = np.lexsort((np.arange(len(owner)), -free, owner))
+        best = order[np.searchsorted(owner[order], np.arange(num))]
+        quality = free[best]
+        spots = contacts[best]
+        gap = spots[:, None, :] - spots[None]
+        close = np.einsum("kli,kli->kl", gap, gap) < reach_sq
+        kept = np.zeros(num, dtype=bool)
+        losers = np.zeros(num, dtype=bool)
+        # Greedy over the (at most a few dozen) candidates, best final score first.
         for k in np.argsort(-_final_scores(quality, prior, params), kind="stable"):
-            if quality[k] <= 0:
-                continue
-            spot = contacts[best[k]]
-            if claimed and np.min(np.sum((np.asarray(claimed) - spot) ** 2, axis=1)) < reach_sq:
-                losers.append(k)
-            else:
-                claimed.append(spot)
-        if not losers:
+            if quality[k] > 0:
+                if np.any(close[k, kept]):
+                    losers[k] = True
+                else:
+                    kept[k] = True
+        if not losers.any():
             break
-        losers_sorted = np.sort(np.asarray(losers, dtype=np.int64))
-        tries = np.flatnonzero(np.isin(owner, losers_sorted))
-        d = contacts[tries][:, None, :] - np.asarray(claimed)[None]
+        tries = np.flatnonzero(losers[owner])
+        d = contacts[tries][:, None, :] - spots[kept][None]
         free[tries[np.min(np.einsum("tci,tci->tc", d, d), axis=1) < reach_sq]] = 0.0
-        sub_best, sub_hits = _best_tries(obstacles, contacts[tries], normals[tries],
-                                         np.searchsorted(losers_sorted, owner[tries]),
-                                         free[tries], cup_radius_m, params.suction)
-        hits[tries] = np.maximum(hits[tries], sub_hits)
-        best[losers_sorted] = tries[sub_best]
+    best, hits = _best_tries(obstacles, contacts, normals, owner, free, cup_radius_m,
+                             params.suction)
     return best, hits, free
 
 
