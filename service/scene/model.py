@@ -202,10 +202,22 @@ class Scene:
     #: The observed surface (full-resolution depth) the cup is judged on; None only in
     #: the probe ``build_scene`` makes for its own lookups.
     surface: DepthSurface | None = None
+    #: Lowest height above the support of the region of interest; None where the ROI
+    #: has no floor (no support, or the support itself taken as the object).
+    roi_min_height_m: float | None = None
 
     @property
     def gravity_cam(self) -> np.ndarray:
         return -self.up_cam
+
+    def above_floor(self, points_cam_m: np.ndarray) -> np.ndarray:
+        """(M,) bool: camera-frame points (M, 3) above the region of interest's floor
+        (``roi_min_height_m`` over the support; all True where it has none): on a thing
+        standing on the support, not on the support beside it."""
+        points = np.asarray(points_cam_m, dtype=np.float64).reshape(-1, 3)
+        if self.support is None or self.roi_min_height_m is None:
+            return np.ones(len(points), dtype=bool)
+        return self.support.signed_distance(points) > self.roi_min_height_m
 
     @cached_property
     def _next_to_labelled(self) -> np.ndarray:
@@ -935,4 +947,6 @@ def build_scene(cloud: Cloud, params: SceneParams | None = None) -> Scene:
         warnings=tuple(warnings),
         surface=DepthSurface(_observed_surface(cloud, grid_labels, grid.stride, params),
                              cloud.intrinsics, nan_invalid=True),
+        roi_min_height_m=(params.min_height_m if support is not None
+                          and WARN_NOTHING_ON_SUPPORT not in warnings else None),
     )

@@ -489,7 +489,8 @@ def verify_candidates(
     pts[::tries], uv[::tries] = contacts, cloud.pixels_uv[rows]
     near = np.linalg.norm(pts - contacts[owner], axis=1) <= 1.5 * params.refine_radius_m
     same = scene.instance_at_pixels(uv) == instance[owner]
-    ok &= near & (same | (instance[owner] < 0))
+    # A try on the instance's rim cell may read the support just past the object.
+    ok &= near & (same | (instance[owner] < 0)) & scene.above_floor(pts)
     ok[::tries] = True
     if exclude:
         ok &= ~excluded_mask(transform_points(cloud.T_base_cam, pts), exclude)

@@ -128,3 +128,24 @@ def test_candidates_that_do_not_verify_are_left_out_when_another_does() -> None:
     alone = verify_candidates(cloud, scene, np.array([fin_row]), np.array([0.95]), None,
                               0.01, params)
     assert len(alone) == 1 and alone.quality[0] == 0.0
+
+
+def test_refinement_stays_on_the_thing_not_the_support_beside_it() -> None:
+    # A low box: a try stepping past its rim reads the table 1.5 cm below, within the
+    # refinement's reach, where a grid cell of the box's can still label the pixel.
+    # Refined grasps stay on the box; the support beside it is below the ROI's floor.
+    low = Box(center_m=(0.0, 0.0, 0.0075), size_m=(0.08, 0.06, 0.015))
+    depth = render_depth(Scene(boxes=(low,)), INTR, T_BASE_CAM)
+    cloud = preprocess(depth, INTR, T_BASE_CAM, ANALYTIC_PREPROCESS)
+    scene = build_scene(cloud)
+    assert scene.roi_min_height_m is not None
+    top = np.flatnonzero(np.abs(cloud.points_base_m[:, 2] - 0.015) < 0.002)
+    xy = cloud.points_base_m[top, :2]
+    rim = top[np.maximum(np.abs(xy[:, 0]) - 0.04, np.abs(xy[:, 1]) - 0.03) > -0.004]
+    out = verify_candidates(cloud, scene, rim, np.full(len(rim), 0.5), None, 0.01,
+                            VerifyParams(num_verified=len(rim), drop_unverified=False))
+    positions = out.positions_cam_m @ T_BASE_CAM[:3, :3].T + T_BASE_CAM[:3, 3]
+    assert len(out) > 0 and np.all(positions[:, 2] > 0.01)
+    assert np.all(scene.above_floor(out.positions_cam_m))
+    table = cloud.points_cam_m[np.abs(cloud.points_base_m[:, 2]) < 0.002][:50]
+    assert not np.any(scene.above_floor(table))
