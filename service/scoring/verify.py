@@ -1,19 +1,23 @@
 """Verified, refined candidates: the last stage of both policies.
 
 A policy proposes candidate rows of the cloud with a prior score (the network's
-probability, or the analytic quality). For the best ``num_verified`` of them this stage
+probability, or the analytic quality). For the best ``num_verified`` of them (the best
+prior of each cube of a cup's radius, so that they lie a cup's width apart) this stage
 
 1. keeps only candidates on an object instance of the scene model (when it has any);
 2. tries the candidate and points around it within ``refine_radius_m`` on the same
-   instance (two rings and two steps toward the instance's centre of mass, taken on the
-   full-resolution depth image);
+   instance, above the region of interest's floor (a ring and two steps toward the
+   instance's centre of mass, taken on the full-resolution depth image);
 3. scores every try on the observed surface: seal on the depth image, approach from a
    plane fitted over the cup's footprint, wrench about the instance's estimated centre
    of mass;
 4. keeps, per candidate, the try of highest quality (seal * wrench, zero where the cup
    body collides with the observed scene: checked best try first, so only the tries
    that could win are checked), and scores it
-   ``quality ** (1 - prior_weight) * prior ** prior_weight``.
+   ``quality ** (1 - prior_weight) * prior ** prior_weight``. Best score first, a
+   candidate whose best try lies within a cup's radius of a better one's takes its best
+   try elsewhere: refined candidates converge on the best spot near them, and copies of
+   one grasp are no fallback for each other.
 
 Instances the image border cuts are not candidates while an uncut instance has one.
 
