@@ -168,6 +168,20 @@ def _ray_planes_cached(intrinsics: CameraIntrinsics, stride: int) -> tuple[np.nd
     return planes
 
 
+@lru_cache(maxsize=_RAY_CACHE_SIZE)
+def _strided_rays_cached(intrinsics: CameraIntrinsics, stride: int) -> np.ndarray:
+    rays = np.ascontiguousarray(pixel_rays(intrinsics)[::stride, ::stride], dtype=np.float64)
+    rays.setflags(write=False)
+    return rays
+
+
+def strided_rays(intrinsics: CameraIntrinsics, stride: int) -> np.ndarray:
+    """``pixel_rays`` at every ``stride``-th pixel in each direction, a contiguous
+    read-only (h, w, 3) float64 array (for grids computed in float64). Cached per
+    intrinsics and stride."""
+    return _strided_rays_cached(intrinsics, int(stride))
+
+
 def ray_planes(intrinsics: CameraIntrinsics, stride: int = 1) -> tuple[np.ndarray, np.ndarray]:
     """The x and y of ``pixel_rays`` at every ``stride``-th pixel, each a contiguous,
     read-only, flattened float32 array (z is 1). Cached per intrinsics and stride."""

@@ -31,7 +31,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from functools import cached_property, lru_cache
+from functools import cached_property
 
 import numpy as np
 from scipy import ndimage
@@ -39,7 +39,7 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import ConvexHull, QhullError
 
-from service.geometry.camera import CameraIntrinsics, pixel_rays
+from service.geometry.camera import strided_rays
 from service.geometry.plane import Plane, fit_plane_lstsq
 from service.geometry.preprocess import Cloud
 from service.geometry.transform import transform_points
@@ -272,14 +272,6 @@ def grid_stride(width: int, params: SceneParams) -> int:
     return max(1, int(round(params.stride_px_at_640 * width / 640.0)))
 
 
-@lru_cache(maxsize=8)
-def _grid_rays(intrinsics: CameraIntrinsics, stride: int) -> np.ndarray:
-    """``pixel_rays`` at every ``stride``-th pixel, a contiguous read-only float64 copy."""
-    rays = np.ascontiguousarray(pixel_rays(intrinsics)[::stride, ::stride], dtype=np.float64)
-    rays.setflags(write=False)
-    return rays
-
-
 def _grid(cloud: Cloud, params: SceneParams) -> _Grid:
     assert cloud.depth_m is not None and cloud.intrinsics is not None
     s = grid_stride(cloud.intrinsics.width, params)
@@ -287,7 +279,7 @@ def _grid(cloud: Cloud, params: SceneParams) -> _Grid:
     valid = (np.asarray(cloud.valid_mask)[::s, ::s] if cloud.valid_mask is not None
              else np.isfinite(depth) & (depth > 0))
     z = np.where(valid, depth, np.nan)
-    points = _grid_rays(cloud.intrinsics, s) * z[..., None]
+    points = strided_rays(cloud.intrinsics, s) * z[..., None]
     h, w = z.shape
     # Central differences; NaN on the border, where a neighbour is missing.
     dx = np.full((h, w, 3), np.nan)
@@ -884,12 +876,16 @@ def build_scene(cloud: Cloud, params: SceneParams | None = None) -> Scene:
 
     # Cloud rows: height and ROI from the points themselves, instances from the grid.
     pts = np.asarray(cloud.points_cam_m, dtype=np.float64)
-    walls = walls if support is not None and WARN_NOTHING_ON_SUPPORT not in warnings else []
+    # The ROI's floor above the support: none without one, or where the support itself
+    # is taken as the object. Rows here, refinement tries later (``Scene.above_floor``).
+    floor_m = (params.min_height_m if support is not None
+               and WARN_NOTHING_ON_SUPPORT not in warnings else None)
+    walls = walls if floor_m is not None else []
     if support is not None:
         row_height = (pts @ support.normal + support.offset).astype(np.float32)
         row_roi = row_height <= params.max_height_m
-        if WARN_NOTHING_ON_SUPPORT not in warnings:
-            row_roi &= row_height > params.min_height_m
+        if floor_m is not None:
+            row_roi &= row_height > floor_m
         if extent is not None:
             idx = np.flatnonzero(row_roi)
             row_roi[idx] = extent.contains(pts[idx] @ basis[:2].T)
@@ -947,6 +943,5 @@ def build_scene(cloud: Cloud, params: SceneParams | None = None) -> Scene:
         warnings=tuple(warnings),
         surface=DepthSurface(_observed_surface(cloud, grid_labels, grid.stride, params),
                              cloud.intrinsics, nan_invalid=True),
-        roi_min_height_m=(params.min_height_m if support is not None
-                          and WARN_NOTHING_ON_SUPPORT not in warnings else None),
+        roi_min_height_m=floor_m,
     )
