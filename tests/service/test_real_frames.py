@@ -125,3 +125,27 @@ def test_whole_frame_rates_are_reported(suction_demo) -> None:
     assert all(0.0 < g.score <= 1.0 for g in out.grasps)
     report("suction_demo, whole frame", [on_object(depth, background, g.pixel_uv)
                                          for g in out.grasps])
+
+
+@pytest.mark.parametrize("policy", ["analytic", "learned"])
+def test_refined_grasps_stand_above_the_roi_floor_in_the_tote(policy) -> None:
+    """On the calibrated parallel-jaw frame the learned top grasp once slid 7 mm above
+    the tote's floor beside the whisk, onto a pixel only the whisk's rim cell labelled:
+    every returned grasp must stand above the region of interest's floor."""
+    folder = DATA / "parallel_jaw_demo"
+    if not folder.is_dir():
+        pytest.skip(f"real frames not found at {folder} (needs ../shared beside the repo)")
+    depth = load_depth(folder / "input-0.depth.png")
+    height, width = depth.shape
+    intrinsics = CameraIntrinsics.from_matrix(np.loadtxt(folder / "camera-0.intrinsics.txt"),
+                                              width, height)
+    T_base_cam = np.loadtxt(folder / "camera-0.pose.txt")
+    out = Predictor({policy: _policy(policy)}, policy).predict(
+        depth, intrinsics, T_base_cam, PredictParams(top_k=TOP_K))
+    scene = out.scene
+    assert scene is not None and scene.support is not None
+    assert scene.roi_min_height_m is not None and len(out.grasps) > 0
+    R, t = T_base_cam[:3, :3], T_base_cam[:3, 3]
+    contacts_cam = (np.array([g.position_m for g in out.grasps]) - t) @ R
+    heights = scene.support.signed_distance(contacts_cam)
+    assert np.all(heights > scene.roi_min_height_m), heights

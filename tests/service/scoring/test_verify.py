@@ -131,9 +131,10 @@ def test_candidates_that_do_not_verify_are_left_out_when_another_does() -> None:
 
 
 def test_refinement_stays_on_the_thing_not_the_support_beside_it() -> None:
-    # A low box: a try stepping past its rim reads the table 1.5 cm below, within the
-    # refinement's reach, where a grid cell of the box's can still label the pixel.
-    # Refined grasps stay on the box; the support beside it is below the ROI's floor.
+    # The contract on a low box, whose rim tries reach the table 1.5 cm below: refined
+    # grasps stay on the box, and the support beside it is below the ROI's floor. (The
+    # real tote frame in tests/service/test_real_frames.py is the case where such a try
+    # won before the rule.)
     low = Box(center_m=(0.0, 0.0, 0.0075), size_m=(0.08, 0.06, 0.015))
     depth = render_depth(Scene(boxes=(low,)), INTR, T_BASE_CAM)
     cloud = preprocess(depth, INTR, T_BASE_CAM, ANALYTIC_PREPROCESS)
