@@ -14,9 +14,10 @@ prior of each cube of a cup's radius, so that they lie a cup's width apart) this
 4. keeps, per candidate, the try of highest quality (seal * wrench, zero where the cup
    body collides with the observed scene: checked best try first, so only the tries
    that could win are checked), and scores it
-   ``quality ** (1 - prior_weight) * prior ** prior_weight``. Best score first, a
-   candidate whose best try lies within a cup's radius of a better one's takes its best
-   try elsewhere: refined candidates converge on the best spot near them, and copies of
+   ``quality ** (1 - prior_weight) * prior ** prior_weight``, each over a floor; where
+   both are under it, the wrench orders the candidates. Best score first, a candidate
+   whose best try lies within a cup's radius of a better one's takes its best try
+   elsewhere: refined candidates converge on the best spot near them, and copies of
    one grasp are no fallback for each other.
 
 Instances the image border cuts are not candidates while an uncut instance has one.
@@ -290,12 +291,18 @@ def _best_tries(obstacles: Surface | None, contacts: np.ndarray, normals: np.nda
     return best, hits
 
 
-def _final_scores(quality: np.ndarray, prior: np.ndarray, params: VerifyParams) -> np.ndarray:
-    """``quality ** (1 - prior_weight) * prior ** prior_weight``. A floor under the
-    quality keeps the prior's order where nothing verifies (a real frame full of holes,
-    where every ring has a gap): the score stays near zero."""
+def _final_scores(quality: np.ndarray, prior: np.ndarray, params: VerifyParams,
+                  floor: np.ndarray | None = None) -> np.ndarray:
+    """``quality ** (1 - prior_weight) * prior ** prior_weight``, each over a floor, so
+    that an order remains where nothing verifies (a real frame full of holes, where
+    every ring has a gap) and the score stays near zero there. The quality's floor is
+    ``quality_floor``, or ``floor`` (K,) where given; the prior's is ``quality_floor``
+    (the analytic policy's prior, its quality at the unrefined point, is zero there
+    too)."""
     w = params.prior_weight
-    return np.maximum(quality, params.quality_floor) ** (1.0 - w) * prior ** w
+    low = params.quality_floor if floor is None else floor
+    return (np.maximum(quality, low) ** (1.0 - w)
+            * np.maximum(prior, params.quality_floor) ** w)
 
 
 #: Rounds of ``_distinct_best_tries``: candidates that still share a spot after them keep
@@ -509,7 +516,13 @@ def verify_candidates(
                                             sc.quality, prior, cup_radius_m, params)
     assert len(best) == num
     quality = free[best] * (1.0 - hits[best])
-    scores = _final_scores(quality, prior, params)
+    # Where neither the verification nor the policy's prior orders candidates (both
+    # under the floor: nothing seals, and the analytic prior, its quality at the
+    # unrefined point, is zero too), the wrench does: nearer the centre of mass first,
+    # a cup body hitting the scene last.
+    unranked = prior <= params.quality_floor
+    floor = params.quality_floor * np.where(unranked, sc.wrench[best] * (1.0 - hits[best]), 1.0)
+    scores = _final_scores(quality, prior, params, floor=floor)
     keep = quality > 0
     if params.drop_unverified and keep.any() and not keep.all():
         # Some candidate verifies: those that do not (no seal, a hopeless wrench, the cup

@@ -150,3 +150,21 @@ def test_refinement_stays_on_the_thing_not_the_support_beside_it() -> None:
     assert np.all(scene.above_floor(out.positions_cam_m))
     table = cloud.points_cam_m[np.abs(cloud.points_base_m[:, 2]) < 0.002][:50]
     assert not np.any(scene.above_floor(table))
+
+
+def test_where_nothing_seals_the_fallback_order_is_nearest_the_centre_of_mass() -> None:
+    from dataclasses import replace
+
+    cloud, scene = _cloud_and_scene()
+    top = np.flatnonzero(np.abs(cloud.points_base_m[:, 2] - TOP_Z) < 0.002)
+    off_centre = np.linalg.norm(cloud.points_base_m[top, :2], axis=1)
+    centre_row, edge_row = top[np.argmin(off_centre)], top[np.argmax(off_centre)]
+    # A cup wider than the 6 cm top overhangs it everywhere: nothing seals, and a prior
+    # of zero (the analytic policy's own quality there) leaves only the wrench to rank.
+    params = replace(VerifyParams(), centre_proposals=0)
+    out = verify_candidates(cloud, scene, np.array([edge_row, centre_row]), np.zeros(2),
+                            None, 0.035, params)
+    assert len(out) == 2 and np.all(out.seal == 0.0)
+    centre = out.scores[out.source_rows == centre_row][0]
+    edge = out.scores[out.source_rows == edge_row][0]
+    assert 0.0 < edge < centre < 0.02
