@@ -144,10 +144,7 @@ class AnalyticPolicy:
         if cloud.depth_m is None or cloud.intrinsics is None:
             raise ValueError("the analytic policy needs the cloud's depth image and intrinsics")
         scene = scene if scene is not None else build_scene(cloud)
-        eligible = scene.instance_labels >= 0
-        if not eligible.any():
-            eligible = scene.roi
-        pool = np.flatnonzero(eligible)
+        pool = scene.candidate_rows()
         if len(pool) == 0:
             timings["inference"] = (time.perf_counter() - start) * 1e3
             return PolicyCandidates(empty.indices, empty.scores, len(cloud),

@@ -10,14 +10,16 @@ candidate is its inverted surface normal, which the grasp-pose stage turns into 
 tool frame.
 
 The network's input is drawn from the scene model's region of interest (its object
-instances; the whole cloud when it found none), so walls, a tote's rim and background
-never reach it. The network was trained in a base frame whose +z points up. When a
-request gives no ``camera_to_base`` the cloud is in the camera frame, so the policy
-rotates the network input so that the scene model's up is +z. The rotation changes
-what the network sees, not which points it returns. A model whose manifest declares the
-``context`` input also gets each input point's object context
-(``service.scene.context.object_context``: offset to its instance's estimated centre of
-mass, height above the support, the instance's size), in the same network frame.
+instances; the rest of the region where they hold too few points, the whole cloud only
+where that does too: ``Scene.candidate_rows``, as the analytic policy draws from it),
+so walls, a tote's rim and background never reach it. The network was trained in a
+base frame whose +z points up. When a request gives no ``camera_to_base`` the cloud is
+in the camera frame, so the policy rotates the network input so that the scene model's
+up is +z. The rotation changes what the network sees, not which points it returns. A
+model whose manifest declares the ``context`` input also gets each input point's object
+context (``service.scene.context.object_context``: offset to its instance's estimated
+centre of mass, height above the support, the instance's size), in the same network
+frame.
 """
 
 from __future__ import annotations
@@ -54,7 +56,8 @@ NORMALS_DEFERRED = "view"
 FPS_BUCKET_TREE_HEIGHT = 5
 
 _BASE_UP = np.array([0.0, 0.0, 1.0])
-#: Below this many points on object instances the network sees the whole cloud.
+#: Below this many points on object instances the network sees the region of interest,
+#: and below this many there the whole cloud (`Scene.candidate_rows`).
 MIN_ROI_POINTS = 32
 
 
@@ -187,8 +190,8 @@ class LearnedPolicy:
                            "loop, several times slower on large clouds")
 
     def _input_rows(self, cloud: Cloud, scene: Scene) -> np.ndarray:
-        pool = np.flatnonzero(scene.instance_labels >= 0)
-        if len(pool) < MIN_ROI_POINTS:
+        pool = scene.candidate_rows(MIN_ROI_POINTS)
+        if len(pool) == 0:
             pool = np.arange(len(cloud))
         sub = cloud if len(pool) == len(cloud) else cloud.select(pool)
         if self.fast_path.bucket_fps:

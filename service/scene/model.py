@@ -219,6 +219,17 @@ class Scene:
             return np.ones(len(points), dtype=bool)
         return self.support.signed_distance(points) > self.roi_min_height_m
 
+    def candidate_rows(self, min_rows: int = 1) -> np.ndarray:
+        """Cloud rows a policy draws its candidates from: the instances' rows; where
+        they are fewer than ``min_rows``, the region of interest's (a thing too broken
+        up by holes to make an instance is still above the support, the table beside
+        it is not); where those are too, none."""
+        for pool in (self.instance_labels >= 0, self.roi):
+            rows = np.flatnonzero(pool)
+            if len(rows) >= min_rows:
+                return rows
+        return np.zeros(0, dtype=np.int64)
+
     @cached_property
     def _next_to_labelled(self) -> np.ndarray:
         """(h, w) bool: grid cells within one cell (8-neighbourhood) of an instance's."""

@@ -11,6 +11,7 @@ from service.geometry.sampling import farthest_point_sampling
 from service.geometry.synthetic import box_and_cylinder_scene, look_at, render_depth
 from service.inference.manifest import load_bundle
 from service.policies.learned import (
+    MIN_ROI_POINTS,
     FastPath,
     LearnedPolicy,
     fast_fps_order,
@@ -165,3 +166,26 @@ def test_pixel_stride_override_is_the_only_departure_from_training(bundle_dir):
     from dataclasses import replace
 
     assert replace(params, pixel_stride=1, normal_method="open3d") == policy.training_preprocess
+
+
+def test_a_thing_too_broken_up_for_an_instance_still_keeps_the_input_off_the_table(policy):
+    from service.geometry.synthetic import Box, Scene
+
+    T_base_cam = look_at(np.array(EYE_M), np.zeros(3))
+    box = Box(center_m=(0.0, 0.0, 0.03), size_m=(0.12, 0.10, 0.06))
+    depth_m = render_depth(Scene(boxes=(box,)), INTRINSICS, T_base_cam)
+    # The sensor reads one pixel in ten on the box (a dark or shiny top): its readings
+    # are too scattered for any instance, but they still stand above the table.
+    cloud_all = preprocess(depth_m, INTRINSICS, T_base_cam, policy.preprocess_params)
+    on_box = np.zeros(depth_m.shape, bool)
+    uv = cloud_all.pixels_uv[cloud_all.points_base_m[:, 2] > 0.01].astype(int)
+    on_box[uv[:, 1].min():uv[:, 1].max() + 1, uv[:, 0].min():uv[:, 0].max() + 1] = True
+    dropped = on_box & (np.random.default_rng(3).random(depth_m.shape) > 0.1)
+    depth_m = np.where(dropped, np.nan, depth_m)
+    cloud = preprocess(depth_m, INTRINSICS, T_base_cam, policy.preprocess_params)
+    scene = build_scene(cloud)
+    assert scene.instances == ()
+    assert scene.roi.sum() >= MIN_ROI_POINTS
+    result = policy.candidates(cloud, scene=scene)
+    heights = cloud.points_base_m[np.asarray(result.indices), 2]
+    assert len(heights) and heights.min() > 0.005, heights.min()
