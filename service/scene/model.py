@@ -116,6 +116,13 @@ class SceneParams:
     wall_min_rise_m: float = 0.05
     wall_min_span_m: float = 0.15
     wall_distance_m: float = 0.012
+    #: A wall has at most ``support_max_below_fraction`` of the support's inliers behind
+    #: it (a box's side face has the table behind it too). One spanning at least
+    #: ``wall_spanning_fraction`` of the support's extent along itself (a shelf bin's
+    #: divider, front to back) may have up to ``wall_spanning_max_behind_fraction``: the
+    #: next bin's floor, level with this one's, seen past the divider's front edge.
+    wall_spanning_fraction: float = 0.6
+    wall_spanning_max_behind_fraction: float = 0.10
     max_walls: int = 4
     wall_ransac_iterations: int = 128
     #: Neighbours whose normals are unknown (next to a hole or an edge) are linked only
@@ -418,7 +425,8 @@ def _walls(
     """Bin walls among ROI points (M, 3) with their heights (M,): up to ``max_walls``
     (unit normal toward the camera, offset) pairs (see ``SceneParams``). A wall has the
     support (``support_points``, its inliers) in front of it: a box's side face, with
-    table behind it too, is not one."""
+    table behind it too, is not one; a plane spanning most of the support's extent may
+    have a little of it behind (``wall_spanning_fraction``)."""
     walls: list[tuple[np.ndarray, float]] = []
     active = np.ones(len(points), dtype=bool)
     max_cos = math.cos(math.radians(params.wall_min_tilt_deg))
@@ -449,13 +457,17 @@ def _walls(
         inl = active & (np.abs(points @ normal + offset) <= params.wall_distance_m)
         h = heights[inl]
         basis = _plane_basis(up)
-        along = points[inl] @ np.cross(up, normal)
+        direction = np.cross(up, normal)
+        along = points[inl] @ direction
+        behind = np.mean(support_points @ normal + offset < -params.wall_distance_m)
+        spanning = bool(len(support_points)) and (
+            np.ptp(along) >= params.wall_spanning_fraction * np.ptp(support_points @ direction))
         if (len(h) and h.min() <= 2 * params.min_height_m + params.wall_distance_m
                 and np.ptp(h) >= params.wall_min_rise_m
                 and np.ptp(along) >= params.wall_min_span_m
                 and abs(float(normal @ basis[2])) <= max_cos
-                and np.mean(support_points @ normal + offset < -params.wall_distance_m)
-                <= params.support_max_below_fraction):
+                and behind <= (params.wall_spanning_max_behind_fraction if spanning
+                               else params.support_max_below_fraction)):
             walls.append((normal, float(offset)))
         # Either way these points are not tried again.
         active &= ~inl

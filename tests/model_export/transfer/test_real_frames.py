@@ -83,3 +83,27 @@ def test_suction_demo_mask_covers_the_cluttered_tote_not_the_whole_image(frames)
     cols = np.nonzero(f.object_mask.any(axis=0))[0]
     width = f.intrinsics.width
     assert cols.min() > 0.15 * width and cols.max() < 0.85 * width
+
+
+@pytest.fixture(scope="module")
+def served():
+    from model_export.transfer.serving import serving_predictors
+    from service.models import bundled_model_dir
+
+    return serving_predictors(bundled_model_dir(), ("learned", "analytic"))
+
+
+@pytest.mark.realdata
+@pytest.mark.parametrize("name", ["apc_shelf/3", "apc_shelf/9"])
+@pytest.mark.parametrize("policy", ["learned", "analytic"])
+def test_a_shelf_bins_dividers_are_walls_not_objects(frames, served, name, policy):
+    """The camera looks into a shelf bin whose next bin's floor, level with this one's,
+    shows past the dividers' front edges: the dividers are walls, so every top-5 grasp
+    lands on a masked object (once the learned top-1 on `apc_shelf/9` was on the left
+    divider, and `apc_shelf/3` had grasps on the structure above the leaning item)."""
+    from model_export.transfer.serving import ask
+
+    f = frames[name]
+    answer = ask(served[policy], policy, f.depth_m, f.intrinsics, f.T_base_cam)
+    assert len(answer.scores) > 0
+    assert mask_hits(f.object_mask, answer.pixels_uv).all(), answer.pixels_uv
