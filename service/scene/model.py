@@ -459,19 +459,31 @@ def _walls(
         basis = _plane_basis(up)
         direction = np.cross(up, normal)
         along = points[inl] @ direction
-        behind = np.mean(support_points @ normal + offset < -params.wall_distance_m)
-        spanning = bool(len(support_points)) and (
-            np.ptp(along) >= params.wall_spanning_fraction * np.ptp(support_points @ direction))
         if (len(h) and h.min() <= 2 * params.min_height_m + params.wall_distance_m
                 and np.ptp(h) >= params.wall_min_rise_m
                 and np.ptp(along) >= params.wall_min_span_m
                 and abs(float(normal @ basis[2])) <= max_cos
-                and behind <= (params.wall_spanning_max_behind_fraction if spanning
-                               else params.support_max_below_fraction)):
+                and _support_behind_allowed(support_points, normal, offset, np.ptp(along),
+                                            direction, params)):
             walls.append((normal, float(offset)))
         # Either way these points are not tried again.
         active &= ~inl
     return walls
+
+
+def _support_behind_allowed(support_points: np.ndarray, normal: np.ndarray, offset: float,
+                            span_m: float, direction: np.ndarray, params: SceneParams) -> bool:
+    """Whether little enough of the support's inliers lies behind a steep plane for it to
+    be a wall: ``support_max_below_fraction``, or ``wall_spanning_max_behind_fraction``
+    for a plane whose span along ``direction`` covers ``wall_spanning_fraction`` of the
+    support's (see ``SceneParams``)."""
+    if not len(support_points):
+        return False
+    behind = float(np.mean(support_points @ normal + offset < -params.wall_distance_m))
+    if behind <= params.support_max_below_fraction:
+        return True
+    spanning = span_m >= params.wall_spanning_fraction * np.ptp(support_points @ direction)
+    return bool(spanning and behind <= params.wall_spanning_max_behind_fraction)
 
 
 def _components(grid: _Grid, roi: np.ndarray, params: SceneParams, focal: float) -> np.ndarray:

@@ -292,15 +292,18 @@ def _best_tries(obstacles: Surface | None, contacts: np.ndarray, normals: np.nda
 
 
 def _final_scores(quality: np.ndarray, prior: np.ndarray, params: VerifyParams,
-                  floor: np.ndarray | None = None) -> np.ndarray:
-    """``quality ** (1 - prior_weight) * prior ** prior_weight``, each over a floor, so
-    that an order remains where nothing verifies (a real frame full of holes, where
-    every ring has a gap) and the score stays near zero there. The quality's floor is
-    ``quality_floor``, or ``floor`` (K,) where given; the prior's is ``quality_floor``
-    (the analytic policy's prior, its quality at the unrefined point, is zero there
-    too)."""
+                  fallback: np.ndarray | None = None) -> np.ndarray:
+    """``quality ** (1 - prior_weight) * prior ** prior_weight``, each over
+    ``quality_floor``, so that an order remains where nothing verifies (a real frame
+    full of holes, where every ring has a gap) and the score stays near zero there.
+    Where the prior is under the floor too (the analytic policy's prior, its quality at
+    the unrefined point, is zero there as well), ``fallback`` (K,) in [0, 1], where
+    given, scales the quality's floor: what orders candidates that nothing else does.
+    """
     w = params.prior_weight
-    low = params.quality_floor if floor is None else floor
+    low = np.full(np.shape(quality), params.quality_floor)
+    if fallback is not None:
+        low = np.where(prior <= params.quality_floor, low * fallback, low)
     return (np.maximum(quality, low) ** (1.0 - w)
             * np.maximum(prior, params.quality_floor) ** w)
 
@@ -516,13 +519,10 @@ def verify_candidates(
                                             sc.quality, prior, cup_radius_m, params)
     assert len(best) == num
     quality = free[best] * (1.0 - hits[best])
-    # Where neither the verification nor the policy's prior orders candidates (both
-    # under the floor: nothing seals, and the analytic prior, its quality at the
-    # unrefined point, is zero too), the wrench does: nearer the centre of mass first,
-    # a cup body hitting the scene last.
-    unranked = prior <= params.quality_floor
-    floor = params.quality_floor * np.where(unranked, sc.wrench[best] * (1.0 - hits[best]), 1.0)
-    scores = _final_scores(quality, prior, params, floor=floor)
+    # Where neither the verification nor the prior orders candidates, the wrench does:
+    # nearer the centre of mass first, a cup body hitting the scene last.
+    scores = _final_scores(quality, prior, params,
+                           fallback=sc.wrench[best] * (1.0 - hits[best]))
     keep = quality > 0
     if params.drop_unverified and keep.any() and not keep.all():
         # Some candidate verifies: those that do not (no seal, a hopeless wrench, the cup
