@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import logging
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -59,6 +60,12 @@ _BASE_UP = np.array([0.0, 0.0, 1.0])
 #: Below this many points on object instances the network sees the region of interest,
 #: and below this many there the whole cloud (`Scene.candidate_rows`).
 MIN_ROI_POINTS = 32
+#: Threads running the network's normal fit and inference beside the scene model's
+#: per-instance part, shared by every policy instance of the process: one per request
+#: in flight (the server admits a few at once; more wait for a free one).
+NETWORK_THREADS = 4
+_NETWORK_THREADS = ThreadPoolExecutor(max_workers=NETWORK_THREADS,
+                                      thread_name_prefix="learned-network")
 
 
 def rotation_taking(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -221,34 +228,11 @@ class LearnedPolicy:
                                        params.normal_radius_m, params.normal_max_nn)
         return normals[inverse.reshape(-1)]
 
-    def candidates(
-        self, cloud: Cloud, timings: dict[str, float] | None = None, *,
-        scene: Scene | None = None,
-    ) -> PolicyCandidates:
-        """Run the network on ``cloud`` (any size) and return its deduplicated picks.
-
-        ``indices`` are unique rows of ``cloud``, best first, with ``scores`` in [0, 1];
-        ``normals_cam`` (K, 3) the normals the network was given there; ``num_points``
-        how many distinct points reached the network.
-
-        ``timings``, when given, receives "sample" (FPS of the network input) and
-        "inference" (onnxruntime) in milliseconds, and the lazy normal fit is added to
-        "normals". ``scene`` is the frame's scene model (built here when not given).
-        """
-        timings = timings if timings is not None else {}
-        if len(cloud) == 0:
-            empty = np.empty(0, dtype=np.int64)
-            return PolicyCandidates(empty, np.empty(0, dtype=np.float32), 0)
-        scene = scene if scene is not None else build_scene(cloud)
-        start = time.perf_counter()
-        input_rows = self._input_rows(cloud, scene)
-        timings["sample"] = (time.perf_counter() - start) * 1e3
-
-        start = time.perf_counter()
+    def _network_input(self, cloud: Cloud, input_rows: np.ndarray, scene: Scene
+                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
+        """Camera-frame normals at ``input_rows``, then the network's points, normals and
+        object context (None for a model without it) in the network's frame."""
         normals_cam = self._input_normals_cam(cloud, input_rows, scene)
-        timings["normals"] = timings.get("normals", 0.0) + (time.perf_counter() - start) * 1e3
-
-        start = time.perf_counter()
         if cloud.frame == "camera":
             R_net_cam = rotation_taking(scene.up_cam, _BASE_UP).astype(np.float32)
         else:
@@ -260,7 +244,47 @@ class LearnedPolicy:
         # from the same scene model the data engine used.
         context = (object_context(cloud.points_cam_m, input_rows, scene, R_net_cam)
                    if self.takes_context else None)
-        output = self.bundle.session.run(points_m, normals, context)
+        return normals_cam, points_m, normals, context
+
+    def candidates(
+        self, cloud: Cloud, timings: dict[str, float] | None = None, *,
+        scene: Scene | None = None,
+    ) -> PolicyCandidates:
+        """Run the network on ``cloud`` (any size) and return its deduplicated picks.
+
+        ``indices`` are unique rows of ``cloud``, best first, with ``scores`` in [0, 1];
+        ``normals_cam`` (K, 3) the normals the network was given there; ``num_points``
+        how many distinct points reached the network.
+
+        ``timings``, when given, receives "sample" (FPS of the network input) and
+        "inference" (onnxruntime) in milliseconds, the lazy normal fit is added to
+        "normals"; the scene's per-instance part (``Scene.complete``), which runs while
+        onnxruntime does, is added to "scene" (so "inference" includes that overlap).
+        ``scene`` is the frame's scene model (built here when not given).
+        """
+        timings = timings if timings is not None else {}
+        if len(cloud) == 0:
+            empty = np.empty(0, dtype=np.int64)
+            return PolicyCandidates(empty, np.empty(0, dtype=np.float32), 0)
+        scene = scene if scene is not None else build_scene(cloud)
+        start = time.perf_counter()
+        input_rows = self._input_rows(cloud, scene)
+        timings["sample"] = (time.perf_counter() - start) * 1e3
+        start = time.perf_counter()
+        normals_cam, points_m, normals, context = self._network_input(cloud, input_rows, scene)
+        timings["normals"] = timings.get("normals", 0.0) + (time.perf_counter() - start) * 1e3
+
+        # onnxruntime releases the interpreter lock while it runs: it runs on a worker
+        # thread while this one builds the scene model's per-instance part, which
+        # verification needs next (the same answers as in sequence; one of the two cores
+        # is otherwise idle while the network runs). A model taking object context has
+        # needed that part already.
+        start = time.perf_counter()
+        job = _NETWORK_THREADS.submit(self.bundle.session.run, points_m, normals, context)
+        scene_start = time.perf_counter()
+        scene.complete()
+        timings["scene"] = timings.get("scene", 0.0) + (time.perf_counter() - scene_start) * 1e3
+        output = job.result()
         timings["inference"] = (time.perf_counter() - start) * 1e3
 
         # The sampler's picks, then every other input point with the classifier's score:

@@ -30,7 +30,8 @@ neighbours are known from the image structure, so no KD-tree over the cloud is n
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from collections.abc import Callable
+from dataclasses import dataclass, field
 from functools import cached_property
 
 import numpy as np
@@ -183,6 +184,17 @@ class Instance:
 
 
 @dataclass(frozen=True)
+class SceneObjects:
+    """The per-instance part of a scene: ``instances``; ``obstacles``, every grid
+    reading queried through the grid for collision checks; ``surface``, the observed
+    surface the cup is judged on."""
+
+    instances: tuple[Instance, ...]
+    obstacles: DepthSurface | None
+    surface: DepthSurface | None
+
+
+@dataclass(frozen=True)
 class Scene:
     """What ``build_scene`` found in one frame. Per-row arrays are over the cloud's rows.
 
@@ -190,9 +202,9 @@ class Scene:
     "support" or "camera"; ``support`` the support plane in the camera frame (normal
     along up) or None; ``height_m`` (N,) float32 height above the support (NaN without
     one); ``roi`` (N,) bool; ``instance_labels`` (N,) int64 (-1: not on an object);
-    ``instances``; ``grid_labels`` (h, w) int64 instance of each grid cell (-1 none) with
-    ``grid_stride`` its pixel spacing; ``obstacles`` every grid reading (raw, not
-    smoothed) queried through the grid, for collision checks; ``warnings``.
+    ``grid_labels`` (h, w) int64 instance of each grid cell (-1 none) with
+    ``grid_stride`` its pixel spacing; ``warnings``. ``instances``, ``obstacles`` and
+    ``surface`` are the per-instance part, built on first use or by ``complete``.
     """
 
     up_cam: np.ndarray
@@ -201,17 +213,47 @@ class Scene:
     height_m: np.ndarray
     roi: np.ndarray
     instance_labels: np.ndarray
-    instances: tuple[Instance, ...]
     grid_labels: np.ndarray
     grid_stride: int
-    obstacles: DepthSurface | None
     warnings: tuple[str, ...]
-    #: The observed surface (full-resolution depth) the cup is judged on; None only in
-    #: the probe ``build_scene`` makes for its own lookups.
-    surface: DepthSurface | None = None
     #: Lowest height above the support of the region of interest; None where the ROI
     #: has no floor (no support, or the support itself taken as the object).
     roi_min_height_m: float | None = None
+    #: Builds the per-instance part on first use (``complete``); None: no instances,
+    #: no surfaces (the probe ``build_scene`` makes for its own lookups).
+    objects_builder: Callable[[], SceneObjects] | None = field(
+        default=None, repr=False, compare=False)
+
+    @cached_property
+    def _objects(self) -> SceneObjects:
+        if self.objects_builder is None:
+            return SceneObjects((), None, None)
+        return self.objects_builder()
+
+    @property
+    def instances(self) -> tuple[Instance, ...]:
+        return self._objects.instances
+
+    @property
+    def obstacles(self) -> DepthSurface | None:
+        """Every grid reading (raw, not smoothed) queried through the grid, for
+        collision checks."""
+        return self._objects.obstacles
+
+    @property
+    def surface(self) -> DepthSurface | None:
+        """The observed surface (full-resolution depth) the cup is judged on."""
+        return self._objects.surface
+
+    def complete(self) -> Scene:
+        """Build the per-instance part now (it is built on first use otherwise): each
+        instance's rows, centre of mass, extent and border cut, and the obstacle and
+        observed surfaces. What the candidates are drawn from (``candidate_rows``,
+        ``instance_labels``, ``height_m``, ``up_cam``) is known without it, so a policy
+        can start its network on them and complete the scene while the network runs.
+        Returns the scene."""
+        self._objects
+        return self
 
     @property
     def gravity_cam(self) -> np.ndarray:
@@ -870,45 +912,6 @@ def build_scene(cloud: Cloud, params: SceneParams | None = None) -> Scene:
         grid_labels = _drop_flat(grid_labels, heights, grid.valid, params)
     num = int(grid_labels.max()) + 1 if grid_labels.size else 0
 
-    # Per instance: centre of mass, extent, border, holes.
-    lab_flat = grid_labels.reshape(-1)
-    on = lab_flat >= 0
-    com_local = _extruded_com(local[on], heights.reshape(-1)[on], lab_flat[on], num,
-                              params.com_cell_m)
-    if params.com_box_weight > 0:
-        box = _footprint_box(local[on, :2], heights.reshape(-1)[on], lab_flat[on], num)
-        com_local = (1 - params.com_box_weight) * com_local + params.com_box_weight * box
-    groups = _touch_groups(grid, grid_labels, num, params.cut_link_m)
-    group_local = com_local
-    if num and groups.max() + 1 < num:
-        group_com = _extruded_com(local[on], heights.reshape(-1)[on], groups[lab_flat[on]],
-                                  int(groups.max()) + 1, params.com_cell_m)
-        group_local = group_com[groups]
-    lift = -support.offset if support is not None else (floor if grid.valid.any() else 0.0)
-
-    def to_cam(c: np.ndarray) -> np.ndarray:
-        # Height above the support -> a position: n . p + d = height with n = up.
-        return np.column_stack([c[:, :2], c[:, 2] + lift]) @ basis if num else np.zeros((0, 3))
-
-    com_cam, group_cam = to_cam(com_local), to_cam(group_local)
-    com_base = transform_points(cloud.T_base_cam, com_cam) if num else com_cam
-    # The border band: the ROI's extent margin can keep a cut thing's last cells off the
-    # very edge of the image.
-    band = max(1, int(math.ceil(params.border_band_fraction * max(h, w))))
-    border = np.zeros((h, w), dtype=bool)
-    border[:band, :] = border[-band:, :] = border[:, :band] = border[:, -band:] = True
-    steep = grid.normal_ok & (np.abs(np.einsum("hwi,i->hw", grid.normals, up))
-                              < math.cos(math.radians(params.wall_min_tilt_deg)))
-    cut = _cut_by_border(grid, above, steep, grid_labels, border, num, params)
-    cells = np.bincount(lab_flat[on], minlength=num)
-    hole_next = np.zeros((h, w), dtype=bool)
-    inval = ~grid.valid
-    hole_next[:, :-1] |= inval[:, 1:]
-    hole_next[:, 1:] |= inval[:, :-1]
-    hole_next[:-1, :] |= inval[1:, :]
-    hole_next[1:, :] |= inval[:-1, :]
-    holes = np.bincount(lab_flat[on & hole_next.reshape(-1)], minlength=num)
-
     # Cloud rows: height and ROI from the points themselves, instances from the grid.
     pts = np.asarray(cloud.points_cam_m, dtype=np.float64)
     # The ROI's floor above the support: none without one, or where the support itself
@@ -929,40 +932,93 @@ def build_scene(cloud: Cloud, params: SceneParams | None = None) -> Scene:
     else:
         row_height = np.full(len(pts), np.nan, dtype=np.float32)
         row_roi = np.ones(len(pts), dtype=bool)
-    probe = Scene(up, source, support, row_height, row_roi, np.zeros(0, np.int64), (),
-                  grid_labels, grid.stride, None, ())
+    probe = Scene(up, source, support, row_height, row_roi, np.zeros(0, np.int64),
+                  grid_labels, grid.stride, ())
     # Instances only for the rows in the region of interest (the others are on none).
     row_labels = np.full(len(pts), -1, dtype=np.int64)
     in_roi = np.flatnonzero(row_roi)
     if len(in_roi):
         row_labels[in_roi] = probe.instance_at_pixels(cloud.pixels_uv[in_roi])
-    rows_sorted = np.argsort(row_labels, kind="stable")
-    bounds = np.searchsorted(row_labels[rows_sorted], np.arange(num + 1))
-    # Per instance, the span of its cells across up and its top: one sort by label.
-    spans = np.zeros((num, 3))
-    if num and np.any(on):
-        by_label = np.flatnonzero(on)[np.argsort(lab_flat[on], kind="stable")]
-        labels_sorted = lab_flat[by_label]
-        starts = np.flatnonzero(np.r_[True, labels_sorted[1:] != labels_sorted[:-1]])
-        present = labels_sorted[starts]
-        for axis in range(2):
-            values = np.ascontiguousarray(local[by_label, axis])
-            spans[present, axis] = (np.maximum.reduceat(values, starts)
-                                    - np.minimum.reduceat(values, starts))
-        spans[present, 2] = np.maximum.reduceat(heights.reshape(-1)[by_label], starts)
-    instances = []
-    for k in range(num):
-        instances.append(Instance(
-            id=k,
-            rows=rows_sorted[bounds[k]:bounds[k + 1]].astype(np.int64),
-            com_cam_m=com_cam[k].astype(np.float64),
-            com_base_m=np.asarray(com_base[k], dtype=np.float64),
-            extent_m=spans[k].copy(),
-            cut_by_border=bool(cut[k]),
-            num_cells=int(cells[k]),
-            hole_fraction=float(holes[k] / max(cells[k], 1)),
-            group_com_cam_m=group_cam[k].astype(np.float64),
-        ))
+
+    def objects() -> SceneObjects:
+        """Per instance: centre of mass, extent, border, holes; the surfaces."""
+        lab_flat = grid_labels.reshape(-1)
+        on = lab_flat >= 0
+        com_local = _extruded_com(local[on], heights.reshape(-1)[on], lab_flat[on], num,
+                                  params.com_cell_m)
+        if params.com_box_weight > 0:
+            box = _footprint_box(local[on, :2], heights.reshape(-1)[on], lab_flat[on], num)
+            com_local = (1 - params.com_box_weight) * com_local + params.com_box_weight * box
+        groups = _touch_groups(grid, grid_labels, num, params.cut_link_m)
+        group_local = com_local
+        if num and groups.max() + 1 < num:
+            group_com = _extruded_com(local[on], heights.reshape(-1)[on],
+                                      groups[lab_flat[on]], int(groups.max()) + 1,
+                                      params.com_cell_m)
+            group_local = group_com[groups]
+        lift = -support.offset if support is not None else (floor if grid.valid.any()
+                                                             else 0.0)
+
+        def to_cam(c: np.ndarray) -> np.ndarray:
+            # Height above the support -> a position: n . p + d = height with n = up.
+            return (np.column_stack([c[:, :2], c[:, 2] + lift]) @ basis if num
+                    else np.zeros((0, 3)))
+
+        com_cam, group_cam = to_cam(com_local), to_cam(group_local)
+        com_base = transform_points(cloud.T_base_cam, com_cam) if num else com_cam
+        # The border band: the ROI's extent margin can keep a cut thing's last cells off
+        # the very edge of the image.
+        band = max(1, int(math.ceil(params.border_band_fraction * max(h, w))))
+        border = np.zeros((h, w), dtype=bool)
+        border[:band, :] = border[-band:, :] = border[:, :band] = border[:, -band:] = True
+        steep = grid.normal_ok & (np.abs(np.einsum("hwi,i->hw", grid.normals, up))
+                                  < math.cos(math.radians(params.wall_min_tilt_deg)))
+        cut = _cut_by_border(grid, above, steep, grid_labels, border, num, params)
+        cells = np.bincount(lab_flat[on], minlength=num)
+        hole_next = np.zeros((h, w), dtype=bool)
+        inval = ~grid.valid
+        hole_next[:, :-1] |= inval[:, 1:]
+        hole_next[:, 1:] |= inval[:, :-1]
+        hole_next[:-1, :] |= inval[1:, :]
+        hole_next[1:, :] |= inval[:-1, :]
+        holes = np.bincount(lab_flat[on & hole_next.reshape(-1)], minlength=num)
+        rows_sorted = np.argsort(row_labels, kind="stable")
+        bounds = np.searchsorted(row_labels[rows_sorted], np.arange(num + 1))
+        # Per instance, the span of its cells across up and its top: one sort by label.
+        spans = np.zeros((num, 3))
+        if num and np.any(on):
+            by_label = np.flatnonzero(on)[np.argsort(lab_flat[on], kind="stable")]
+            labels_sorted = lab_flat[by_label]
+            starts = np.flatnonzero(np.r_[True, labels_sorted[1:] != labels_sorted[:-1]])
+            present = labels_sorted[starts]
+            for axis in range(2):
+                values = np.ascontiguousarray(local[by_label, axis])
+                spans[present, axis] = (np.maximum.reduceat(values, starts)
+                                        - np.minimum.reduceat(values, starts))
+            spans[present, 2] = np.maximum.reduceat(heights.reshape(-1)[by_label], starts)
+        instances = tuple(
+            Instance(
+                id=k,
+                rows=rows_sorted[bounds[k]:bounds[k + 1]].astype(np.int64),
+                com_cam_m=com_cam[k].astype(np.float64),
+                com_base_m=np.asarray(com_base[k], dtype=np.float64),
+                extent_m=spans[k].copy(),
+                cut_by_border=bool(cut[k]),
+                num_cells=int(cells[k]),
+                hole_fraction=float(holes[k] / max(cells[k], 1)),
+                group_com_cam_m=group_cam[k].astype(np.float64),
+            )
+            for k in range(num))
+        assert cloud.depth_m is not None and cloud.intrinsics is not None
+        return SceneObjects(
+            instances=instances,
+            obstacles=DepthSurface(cloud.depth_m, cloud.intrinsics, cloud.valid_mask,
+                                   stride=grid.stride,
+                                   window_samples=OBSTACLE_WINDOW_SAMPLES),
+            surface=DepthSurface(_observed_surface(cloud, grid_labels, grid.stride, params),
+                                 cloud.intrinsics, nan_invalid=True),
+        )
+
     return Scene(
         up_cam=up.astype(np.float64),
         up_source=source,
@@ -970,13 +1026,9 @@ def build_scene(cloud: Cloud, params: SceneParams | None = None) -> Scene:
         height_m=row_height,
         roi=row_roi,
         instance_labels=row_labels.astype(np.int64),
-        instances=tuple(instances),
         grid_labels=grid_labels,
         grid_stride=grid.stride,
-        obstacles=DepthSurface(cloud.depth_m, cloud.intrinsics, cloud.valid_mask,
-                               stride=grid.stride, window_samples=OBSTACLE_WINDOW_SAMPLES),
         warnings=tuple(warnings),
-        surface=DepthSurface(_observed_surface(cloud, grid_labels, grid.stride, params),
-                             cloud.intrinsics, nan_invalid=True),
         roi_min_height_m=floor_m,
+        objects_builder=objects,
     )
