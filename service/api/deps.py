@@ -2,6 +2,9 @@
 
 Routes declare ``registry: RegistryDep`` and so on; nothing is read from module globals,
 so every app built by ``create_app`` has its own settings, registry, limiter and metrics.
+They are ``async``: each is an attribute lookup, and FastAPI runs a plain ``def``
+dependency on its thread pool, a round trip from the event loop per dependency and
+request.
 """
 
 from __future__ import annotations
@@ -20,19 +23,19 @@ from service.settings import Settings
 STARTING_MESSAGE = "the service is starting; models are not loaded yet"
 
 
-def get_settings(request: Request) -> Settings:
+async def get_settings(request: Request) -> Settings:
     """The app's settings."""
     settings: Settings = request.app.state.settings
     return settings
 
 
-def get_metrics(request: Request) -> ServiceMetrics:
+async def get_metrics(request: Request) -> ServiceMetrics:
     """The app's metrics."""
     metrics: ServiceMetrics = request.app.state.metrics
     return metrics
 
 
-def get_registry(request: Request) -> PolicyRegistry:
+async def get_registry(request: Request) -> PolicyRegistry:
     """The loaded policies; 503 until the lifespan has loaded them."""
     registry: PolicyRegistry | None = getattr(request.app.state, "registry", None)
     if registry is None:
@@ -40,7 +43,7 @@ def get_registry(request: Request) -> PolicyRegistry:
     return registry
 
 
-def get_limiter(request: Request) -> InferenceLimiter:
+async def get_limiter(request: Request) -> InferenceLimiter:
     """The inference limiter; 503 until the lifespan has created it."""
     limiter: InferenceLimiter | None = getattr(request.app.state, "limiter", None)
     if limiter is None:
@@ -48,7 +51,7 @@ def get_limiter(request: Request) -> InferenceLimiter:
     return limiter
 
 
-def get_feedback(request: Request) -> FeedbackService:
+async def get_feedback(request: Request) -> FeedbackService:
     """The feedback service; 503 until the lifespan has opened it."""
     feedback: FeedbackService | None = getattr(request.app.state, "feedback", None)
     if feedback is None:

@@ -252,7 +252,7 @@ class Scene:
         ``instance_labels``, ``height_m``, ``up_cam``) is known without it, so a policy
         can start its network on them and complete the scene while the network runs.
         Returns the scene."""
-        self._objects
+        _ = self._objects
         return self
 
     @property

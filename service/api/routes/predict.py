@@ -15,7 +15,8 @@ from dataclasses import replace
 from typing import Annotated, Any
 
 import numpy as np
-from fastapi import APIRouter, Depends, Request
+from fastapi import APIRouter, Depends, Request, Response
+from pydantic import BaseModel
 
 from service import schemas
 from service.api.context import STATE_LOG_FIELDS, STATE_REQUEST_ID, STATE_STARTED
@@ -108,6 +109,13 @@ def _decode(body: PredictInput, max_pixels: int) -> tuple[np.ndarray, np.ndarray
     return depth_to_metres(depth, body.depth_scale), mask
 
 
+def json_response(body: BaseModel) -> Response:
+    """``body`` serialised as the JSON response. A route returning its model instead
+    would have FastAPI validate it against ``response_model`` again, on the thread pool
+    for a plain ``def`` route; ``response_model`` still documents the schema."""
+    return Response(body.model_dump_json(), media_type="application/json")
+
+
 def to_response(prediction: Prediction, request_id: str,
                 timings_ms: dict[str, float]) -> schemas.PredictResponse:
     """The wire response of a prediction."""
@@ -146,7 +154,7 @@ def predict(
     limiter: LimiterDep,
     settings: SettingsDep,
     metrics: MetricsDep,
-) -> schemas.PredictResponse:
+) -> Response:
     """Ranked suction grasps for one depth image (JSON or multipart, see API.md).
 
     Deadline: ``Settings.request_timeout_s`` from arrival; past it the answer is 504
@@ -200,7 +208,7 @@ def predict(
         num_points=prediction.num_points,
         grasps=len(response.grasps),
     )
-    return response
+    return json_response(response)
 
 
 for _path, _operation_id in (("/v1/predict", "predict_v1"), ("/predict", "predict")):

@@ -14,7 +14,7 @@ from dataclasses import replace
 from typing import Annotated
 
 import numpy as np
-from fastapi import APIRouter, Depends, Request
+from fastapi import APIRouter, Depends, Request, Response
 
 from service import schemas
 from service.api.context import STATE_LOG_FIELDS, STATE_REQUEST_ID, STATE_STARTED
@@ -27,6 +27,7 @@ from service.api.routes.predict import (
     STAGE_TOTAL,
     _decode,
     build_params,
+    json_response,
 )
 from service.api.scene_summary import scene_summary
 from service.errors import GraspServiceError, ModelError
@@ -113,7 +114,7 @@ def score(
     limiter: LimiterDep,
     settings: SettingsDep,
     metrics: MetricsDep,
-) -> schemas.ScoreResponse:
+) -> Response:
     """Seal, wrench, collision, quality and the learned single-point score of each given
     point (pixels, or positions in the answer's frame); points that hit no surface are
     answered ``valid: false`` with a reason. Same deadlines and limits as predict."""
@@ -157,7 +158,7 @@ def score(
         policy=scoring.policy, model=scoring.model.name,
         model_version=scoring.model.version, points=len(response.scores),
     )
-    return response
+    return json_response(response)
 
 
 router.add_api_route(

@@ -62,8 +62,23 @@ def test_candidates_are_unique_rows_of_the_cloud_best_first(policy, scene_cloud)
     assert np.all((result.indices >= 0) & (result.indices < len(scene_cloud)))
     assert np.all(np.diff(result.scores) <= 0)
     assert np.all((result.scores >= 0) & (result.scores <= 1))
-    assert set(timings) == {"sample", "normals", "inference"}
+    # "scene": the scene model's per-instance part, built while the network ran.
+    assert set(timings) == {"sample", "normals", "scene", "inference"}
     np.testing.assert_allclose(np.linalg.norm(result.normals_cam, axis=1), 1.0, atol=1e-5)
+
+
+def test_the_scene_completed_while_the_network_runs_gives_the_same_candidates(
+        policy, scene_cloud):
+    # The policy builds the scene's per-instance part beside onnxruntime; a scene
+    # completed beforehand must give exactly the same candidates.
+    lazy = build_scene(scene_cloud)
+    assert "_objects" not in vars(lazy)
+    overlapped = policy.candidates(scene_cloud, scene=lazy)
+    assert "_objects" in vars(lazy)
+    sequential = policy.candidates(scene_cloud, scene=build_scene(scene_cloud).complete())
+    np.testing.assert_array_equal(overlapped.indices, sequential.indices)
+    np.testing.assert_array_equal(overlapped.scores, sequential.scores)
+    np.testing.assert_array_equal(overlapped.normals_cam, sequential.normals_cam)
 
 
 def _depth_and_pose():
