@@ -1,15 +1,15 @@
 """Surface normals, oriented toward the camera (the outward side of an observed surface).
 
 Two estimators: Open3D's ``estimate_normals`` over a whole cloud (hybrid KD-tree
-search), and a local plane fit evaluated only at query points (candidates), which is
-cheaper when only a few hundred normals are needed.
+search), and a local plane fit evaluated only at query points (candidates), over the
+neighbours the same hybrid search finds, which is cheaper when only a few hundred
+normals are needed.
 """
 
 from __future__ import annotations
 
 import numpy as np
 import open3d as o3d
-from scipy.spatial import cKDTree
 
 #: Neighbours below which a plane fit is not trusted.
 MIN_PLANE_FIT_NEIGHBORS = 3
@@ -96,41 +96,51 @@ def estimate_normals(
     return orient_toward(normals, points_cam_m.astype(np.float64), viewpoint_m).astype(np.float32)
 
 
+def hybrid_neighbours(points_m: np.ndarray, query_m: np.ndarray, radius_m: float,
+                      max_nn: int) -> tuple[np.ndarray, np.ndarray]:
+    """The ``max_nn`` nearest of ``points_m`` (N, 3) within ``radius_m`` of each query
+    point (M, 3): (indices (M, max_nn) int64, N where a slot is empty; counts (M,)
+    int64). Open3D's batched hybrid search, the search of ``estimate_normals`` (the
+    same neighbours), in one call for every query point."""
+    points = np.ascontiguousarray(points_m, dtype=np.float64).reshape(-1, 3)
+    query = np.ascontiguousarray(query_m, dtype=np.float64).reshape(-1, 3)
+    num = len(points)
+    if num == 0 or len(query) == 0 or max_nn <= 0:
+        return np.full((len(query), max(max_nn, 0)), num, np.int64), np.zeros(len(query), np.int64)
+    search = o3d.core.nns.NearestNeighborSearch(o3d.core.Tensor(points))
+    search.hybrid_index(radius_m)
+    found, _, counts = search.hybrid_search(o3d.core.Tensor(query), radius_m, max_nn)
+    idx = found.numpy().astype(np.int64, copy=False).reshape(len(query), max_nn)
+    counts = counts.numpy().astype(np.int64, copy=False).reshape(-1)
+    idx = np.where(np.arange(max_nn) < counts[:, None], idx, num)
+    return idx, counts
+
+
 def plane_fit_normals(
     points_m: np.ndarray,
     query_m: np.ndarray,
     radius_m: float,
     max_nn: int,
     *,
-    tree: cKDTree | None = None,
     viewpoint_m: np.ndarray = _CAMERA_ORIGIN,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Normals at query points (M, 3) from a plane fit to their neighbours in ``points_m``.
 
-    The neighbours are the ``max_nn`` nearest within ``radius_m``; the normal is the
-    eigenvector of the smallest eigenvalue of their covariance, oriented toward
-    ``viewpoint_m``. Returns (normals (M, 3) float32, neighbour counts (M,) int64);
-    where fewer than ``MIN_PLANE_FIT_NEIGHBORS`` neighbours exist the normal is the
-    direction toward the viewpoint.
+    The neighbours are the ``max_nn`` nearest within ``radius_m`` (``hybrid_neighbours``);
+    the normal is the eigenvector of the smallest eigenvalue of their covariance,
+    oriented toward ``viewpoint_m``. Returns (normals (M, 3) float32, neighbour counts
+    (M,) int64); where fewer than ``MIN_PLANE_FIT_NEIGHBORS`` neighbours exist the
+    normal is the direction toward the viewpoint.
     """
     query = np.asarray(query_m, dtype=np.float64).reshape(-1, 3)
     if query.shape[0] == 0:
         return np.zeros((0, 3), np.float32), np.zeros(0, np.int64)
-    # An unbalanced tree without compacted nodes builds in about half the time and
-    # answers the same queries: this tree serves one batch of queries.
-    tree = tree if tree is not None else cKDTree(points_m, balanced_tree=False,
-                                                 compact_nodes=False)
-    k = min(max_nn, tree.n)
-    dist, idx = tree.query(query, k=k, distance_upper_bound=radius_m,
-                            workers=-1 if len(query) >= 2048 else 1)
-    dist = dist.reshape(len(query), k)
-    idx = idx.reshape(len(query), k)
-    counts = np.isfinite(dist).sum(axis=1)
+    data = np.asarray(points_m, dtype=np.float64).reshape(-1, 3)
+    idx, counts = hybrid_neighbours(data, query, radius_m, max_nn)
     # Per coordinate, the neighbours' values about the cloud's mean (small numbers, so
-    # the second moments keep float64's precision), with a 0 appended: a missing
-    # neighbour has index tree.n and adds nothing to the sums.
-    data = np.asarray(tree.data, dtype=np.float64)
-    centre = data.mean(axis=0)
+    # the second moments keep float64's precision), with a 0 appended: an empty slot
+    # has index len(data) and adds nothing to the sums.
+    centre = data.mean(axis=0) if len(data) else np.zeros(3)
     coords = [np.take(np.append(data[:, i] - centre[i], 0.0), idx) for i in range(3)]
     safe = np.maximum(counts, 1)
     means = [c.sum(axis=1) / safe for c in coords]
@@ -144,7 +154,7 @@ def plane_fit_normals(
     if np.any(few):
         to_view = np.asarray(viewpoint_m) - query[few]
         normals[few] = to_view / np.maximum(np.linalg.norm(to_view, axis=1, keepdims=True), 1e-12)
-    return orient_toward(normals, query, viewpoint_m).astype(np.float32), counts.astype(np.int64)
+    return orient_toward(normals, query, viewpoint_m).astype(np.float32), counts
 
 
 def depth_image_normals(
