@@ -107,9 +107,11 @@ def hybrid_neighbours(points_m: np.ndarray, query_m: np.ndarray, radius_m: float
     num = len(points)
     if num == 0 or len(query) == 0 or max_nn <= 0:
         return np.full((len(query), max(max_nn, 0)), num, np.int64), np.zeros(len(query), np.int64)
-    search = o3d.core.nns.NearestNeighborSearch(o3d.core.Tensor(points))
+    cpu = o3d.core.Device("CPU:0")
+    search = o3d.core.nns.NearestNeighborSearch(o3d.core.Tensor(points, o3d.core.float64, cpu))
     search.hybrid_index(radius_m)
-    found, _, counts = search.hybrid_search(o3d.core.Tensor(query), radius_m, max_nn)
+    found, _, counts = search.hybrid_search(o3d.core.Tensor(query, o3d.core.float64, cpu),
+                                            radius_m, max_nn)
     idx = found.numpy().astype(np.int64, copy=False).reshape(len(query), max_nn)
     counts = counts.numpy().astype(np.int64, copy=False).reshape(-1)
     idx = np.where(np.arange(max_nn) < counts[:, None], idx, num)
