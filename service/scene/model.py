@@ -4,8 +4,9 @@ One pure function, ``build_scene(cloud, params)``, computed once per request by 
 predictor and handed unchanged to whichever policy runs, to candidate verification and
 to the evaluation. Steps 1 to 5 and each cloud row's instance are computed at once;
 the per-instance part of step 6 and the observed surfaces on first use
-(``Scene.complete``), so that the learned policy can build them while its network runs. It works on a strided copy of the depth image (the "grid"), where
-neighbours are known from the image structure, so no KD-tree over the cloud is needed:
+(``Scene.complete``), so that the learned policy can build them while its network
+runs. It works on a strided copy of the depth image (the "grid"), where neighbours are
+known from the image structure, so no KD-tree over the cloud is needed:
 
 1. Grid points and normals: every ``stride``-th reading, back-projected; normals by
    central differences, invalid across depth discontinuities.
