@@ -29,7 +29,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -74,6 +74,11 @@ class VerifyParams:
     #: verifies (they stay when none does: the answer then warns of low confidence).
     drop_unverified: bool = True
     quality_floor: float = 0.01
+    #: A try on an object whose cup rim lies on things (any instance) for less than
+    #: this share of ``rim_samples`` points straddles the object's edge, the ring
+    #: half on the support beside it: it does not verify (0: no such check).
+    rim_on_objects_min: float = 0.75
+    rim_samples: int = 16
     suction: SuctionModelParams = field(default_factory=SuctionModelParams)
 
 
@@ -289,6 +294,24 @@ def _best_tries(obstacles: Surface | None, contacts: np.ndarray, normals: np.nda
         hits[rest] = collision_mask(obstacles, contacts[rest], -normals[rest], cup_radius_m,
                                     params)
     return best, hits
+
+
+def rim_on_objects(scene: Scene, intrinsics: CameraIntrinsics, contacts_cam_m: np.ndarray,
+                   normals_cam: np.ndarray, cup_radius_m: float, samples: int) -> np.ndarray:
+    """(M,) share of ``samples`` points on each cup's rim (a circle of ``cup_radius_m``
+    about the contact, across its normal) whose pixel is on an instance of ``scene``."""
+    contacts = np.asarray(contacts_cam_m, dtype=np.float64).reshape(-1, 3)
+    if len(contacts) == 0 or samples <= 0:
+        return np.ones(len(contacts))
+    frames = suction_frames(-np.asarray(normals_cam, dtype=np.float64).reshape(-1, 3))
+    angles = np.linspace(0.0, 2.0 * np.pi, samples, endpoint=False)
+    circle = np.stack([np.cos(angles), np.sin(angles)], axis=1) * cup_radius_m
+    rim = contacts[:, None, :] + np.einsum("ak,mkj->maj", circle, frames[:, :2])
+    uv = project(rim.reshape(-1, 3), intrinsics)
+    on = scene.instance_at_pixels(uv) >= 0
+    inside = np.all(np.isfinite(uv), axis=1) & (uv[:, 0] >= 0) & (uv[:, 1] >= 0) \
+        & (uv[:, 0] <= intrinsics.width - 1) & (uv[:, 1] <= intrinsics.height - 1)
+    return (on & inside).reshape(len(contacts), samples).mean(axis=1)
 
 
 def _final_scores(quality: np.ndarray, prior: np.ndarray, params: VerifyParams,
@@ -512,6 +535,16 @@ def verify_candidates(
     idx = np.flatnonzero(ok)
     normals, sc = score_observed(surface, None, scene, pts[idx], instance[owner[idx]],
                                  cup_radius_m, params.suction, collision="none")
+    if params.rim_on_objects_min > 0 and scene.instances:
+        # A cup on an object's edge, its rim half on the support beside it, does not
+        # verify, however flat the two look together (a thin object on a bin floor).
+        on_object_try = instance[owner[idx]] >= 0
+        share = rim_on_objects(scene, cloud.intrinsics, pts[idx][on_object_try],
+                               normals[on_object_try], cup_radius_m, params.rim_samples)
+        straddles = np.zeros(len(idx), dtype=bool)
+        straddles[on_object_try] = share < params.rim_on_objects_min
+        if np.any(straddles):
+            sc = replace(sc, quality=np.where(straddles, 0.0, sc.quality))
     # Best try per candidate: highest quality, the earliest (the candidate itself) on
     # ties; the collision is checked only on the tries that could be it; no two
     # candidates on the same spot.

@@ -11,7 +11,7 @@ from service.geometry.synthetic import Box, Scene, look_at, render_depth
 from service.policies.analytic import ANALYTIC_PREPROCESS
 from service.pose.ranking import spread_order
 from service.scene import build_scene
-from service.scoring.verify import VerifyParams, verify_candidates
+from service.scoring.verify import VerifyParams, rim_on_objects, verify_candidates
 from service.types import ExcludeSphere
 
 INTR = CameraIntrinsics(fx=600.0, fy=600.0, cx=319.5, cy=239.5, width=640, height=480)
@@ -39,6 +39,19 @@ def test_a_candidate_at_the_edge_of_a_face_is_moved_onto_it() -> None:
     refined_base = (T_BASE_CAM[:3, :3] @ out.positions_cam_m[0]) + T_BASE_CAM[:3, 3]
     assert refined_base[0] < cloud.points_base_m[edge_row, 0] - 0.004  # away from the edge
     assert out.seal[0] > 0.5 and out.quality[0] > 0.5
+
+
+def test_a_cup_rim_over_the_edge_of_an_object_is_half_off_it() -> None:
+    cloud, scene = _cloud_and_scene()
+    top = np.flatnonzero(np.abs(cloud.points_base_m[:, 2] - TOP_Z) < 0.002)
+    centre = top[np.argmin(np.linalg.norm(cloud.points_base_m[top, :2], axis=1))]
+    edge = top[np.argmax(cloud.points_base_m[top, 0])]
+    rows = np.array([centre, edge])
+    up = np.tile(T_BASE_CAM[:3, :3].T @ np.array([0.0, 0.0, 1.0]), (2, 1))
+    share = rim_on_objects(scene, INTR, cloud.points_cam_m[rows], up, 0.01, 16)
+    assert share[0] == 1.0
+    # Half the rim hangs past the box's +x face, over the table.
+    assert 0.3 <= share[1] <= 0.7
 
 
 def test_candidates_off_every_object_are_dropped() -> None:
