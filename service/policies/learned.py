@@ -25,6 +25,8 @@ frame.
 from __future__ import annotations
 
 import logging
+import os
+import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, replace
@@ -60,12 +62,23 @@ _BASE_UP = np.array([0.0, 0.0, 1.0])
 #: Below this many points on object instances the network sees the region of interest,
 #: and below this many there the whole cloud (`Scene.candidate_rows`).
 MIN_ROI_POINTS = 32
-#: Threads running the network's normal fit and inference beside the scene model's
-#: per-instance part, shared by every policy instance of the process: one per request
-#: in flight (the server admits a few at once; more wait for a free one).
+#: Threads running onnxruntime beside the scene model's per-instance part, shared by
+#: every policy instance of the process: one per request in flight (the server admits
+#: a few at once; more wait for a free one).
 NETWORK_THREADS = 4
-_NETWORK_THREADS = ThreadPoolExecutor(max_workers=NETWORK_THREADS,
-                                      thread_name_prefix="learned-network")
+_network_pool: tuple[int, ThreadPoolExecutor] | None = None
+_network_pool_lock = threading.Lock()
+
+
+def network_threads() -> ThreadPoolExecutor:
+    """This process's pool for the network runs, made on first use (a process forked
+    from one that had used it gets its own: a pool's threads do not survive a fork)."""
+    global _network_pool
+    with _network_pool_lock:
+        if _network_pool is None or _network_pool[0] != os.getpid():
+            _network_pool = (os.getpid(), ThreadPoolExecutor(
+                max_workers=NETWORK_THREADS, thread_name_prefix="learned-network"))
+        return _network_pool[1]
 
 
 def rotation_taking(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -280,7 +293,7 @@ class LearnedPolicy:
         # is otherwise idle while the network runs). A model taking object context has
         # needed that part already.
         start = time.perf_counter()
-        job = _NETWORK_THREADS.submit(self.bundle.session.run, points_m, normals, context)
+        job = network_threads().submit(self.bundle.session.run, points_m, normals, context)
         scene_start = time.perf_counter()
         scene.complete()
         timings["scene"] = timings.get("scene", 0.0) + (time.perf_counter() - scene_start) * 1e3

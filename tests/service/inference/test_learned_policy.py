@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import os
+import signal
+
 import numpy as np
 import pytest
 
@@ -79,6 +82,27 @@ def test_the_scene_completed_while_the_network_runs_gives_the_same_candidates(
     np.testing.assert_array_equal(overlapped.indices, sequential.indices)
     np.testing.assert_array_equal(overlapped.scores, sequential.scores)
     np.testing.assert_array_equal(overlapped.normals_cam, sequential.normals_cam)
+
+
+@pytest.mark.skipif(not hasattr(os, "fork"), reason="needs os.fork")
+def test_a_forked_process_runs_the_network_on_threads_of_its_own(policy, scene_cloud):
+    # A thread pool's threads do not survive a fork: a child reusing its parent's pool
+    # would wait forever for them (the alarm ends such a child instead).
+    expected = policy.candidates(scene_cloud).indices  # the parent's pool exists now
+    read_end, write_end = os.pipe()
+    pid = os.fork()
+    if pid == 0:  # pragma: no cover - runs in the child
+        try:
+            signal.alarm(60)
+            os.write(write_end, policy.candidates(scene_cloud).indices.tobytes())
+        finally:
+            os._exit(0)
+    os.close(write_end)
+    with os.fdopen(read_end, "rb") as pipe:
+        got = pipe.read()
+    _, status = os.waitpid(pid, 0)
+    assert os.WIFEXITED(status), "the forked child did not finish"
+    np.testing.assert_array_equal(np.frombuffer(got, dtype=np.int64), expected)
 
 
 def _depth_and_pose():
