@@ -231,7 +231,7 @@ class Predictor:
                 T_base_cam=T, timings_ms=timings, warnings=warnings, cloud=cloud,
             )
         start = time.perf_counter()
-        scene = build_scene(cloud, self.scene_params)
+        scene = build_scene(cloud, self.scene_params).complete()
         timings["scene"] = _ms(start)
         warnings.extend(scene.warnings)
         cup_radius = float(params.cup_radius_m or getattr(policy, "cup_radius_m", None)

@@ -30,7 +30,7 @@ import numpy as np
 
 from service.geometry.preprocess import Cloud, PreprocessParams
 from service.geometry.sampling import farthest_point_sampling
-from service.scene import Scene, build_scene
+from service.scene import Scene, build_scene, complete_scene
 from service.scene.model import WARN_UP_FROM_CAMERA, WARN_UP_FROM_PLANE
 from service.scoring.suction import DepthSurface, SuctionModelParams
 from service.scoring.verify import (
@@ -136,14 +136,15 @@ class AnalyticPolicy:
         timings: dict[str, float] | None,
     ) -> PolicyCandidates:
         timings = timings if timings is not None else {}
-        start = time.perf_counter()
         p = self.params
         empty = PolicyCandidates(np.zeros(0, np.int64), np.zeros(0, np.float32), len(cloud))
         if len(cloud) == 0:
             return empty
         if cloud.depth_m is None or cloud.intrinsics is None:
             raise ValueError("the analytic policy needs the cloud's depth image and intrinsics")
-        scene = scene if scene is not None else build_scene(cloud)
+        # The scene's per-instance part (centres of mass, surfaces) is needed at once.
+        scene = complete_scene(scene if scene is not None else build_scene(cloud), timings)
+        start = time.perf_counter()
         pool = scene.candidate_rows()
         if len(pool) == 0:
             timings["inference"] = (time.perf_counter() - start) * 1e3

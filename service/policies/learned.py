@@ -38,7 +38,7 @@ from service.geometry.preprocess import Cloud, PreprocessParams, sample_network_
 from service.geometry.sampling import fps_with_padding
 from service.inference.manifest import ModelBundle
 from service.policies import PolicyCandidates
-from service.scene import Scene, build_scene
+from service.scene import Scene, build_scene, complete_scene
 from service.scene.context import object_context
 from service.types import ModelIdentity
 
@@ -294,9 +294,7 @@ class LearnedPolicy:
         # needed that part already.
         start = time.perf_counter()
         job = network_threads().submit(self.bundle.session.run, points_m, normals, context)
-        scene_start = time.perf_counter()
-        scene.complete()
-        timings["scene"] = timings.get("scene", 0.0) + (time.perf_counter() - scene_start) * 1e3
+        complete_scene(scene, timings)
         output = job.result()
         timings["inference"] = (time.perf_counter() - start) * 1e3
 

@@ -33,6 +33,7 @@ known from the image structure, so no KD-tree over the cloud is needed:
 from __future__ import annotations
 
 import math
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from functools import cached_property
@@ -824,6 +825,16 @@ def _observed_surface(cloud: Cloud, labels: np.ndarray, stride: int, params: Sce
                                        params.smoothing_max_step_m,
                                        params.hole_fill_min_readings)
     return out
+
+
+def complete_scene(scene: Scene, timings: dict[str, float]) -> Scene:
+    """``scene.complete()``, its milliseconds added to ``timings["scene"]``: the scene
+    stage of an answer covers both parts of the scene model, wherever the second is
+    built."""
+    start = time.perf_counter()
+    scene.complete()
+    timings["scene"] = timings.get("scene", 0.0) + (time.perf_counter() - start) * 1e3
+    return scene
 
 
 def build_scene(cloud: Cloud, params: SceneParams | None = None) -> Scene:
