@@ -79,10 +79,17 @@ def voxel_downsample(points_m: np.ndarray, voxel_size_m: float) -> np.ndarray:
         first = np.r_[True, sorted_keys[1:] != sorted_keys[:-1]]
         rows = order[first]
     else:
+        # The voxel's winner is the smallest packed key it holds, so each run of
+        # consecutive points in one voxel (a back-projected image's row crosses a voxel in
+        # a few pixels) need only send its smallest to the sort: the same rows, for a
+        # sort of a third to a half as many keys.
+        starts = np.flatnonzero(np.r_[True, keys[1:] != keys[:-1]])
         keys *= _CENTRE_RANK_LEVELS + 1
         keys += rank
         keys *= num
         keys += np.arange(num)
+        if len(starts) < num:
+            keys = np.minimum.reduceat(keys, starts)
         packed = np.sort(keys)
         sorted_keys = packed // per_voxel
         first = np.r_[True, sorted_keys[1:] != sorted_keys[:-1]]

@@ -366,7 +366,10 @@ def _grid(cloud: Cloud, params: SceneParams) -> _Grid:
     ok &= norm > 0
     normals /= np.where(ok, norm, 1.0)[..., None]
     seen = np.nan_to_num(points)
-    normals[n0 * seen[..., 0] + n1 * seen[..., 1] + n2 * seen[..., 2] > 0] *= -1.0
+    # Toward the camera: a sign per cell, multiplied in (a boolean-indexed assignment
+    # over the (h, w, 3) array costs several times more).
+    away = n0 * seen[..., 0] + n1 * seen[..., 1] + n2 * seen[..., 2] > 0
+    normals *= np.where(away, -1.0, 1.0)[..., None]
     return _Grid(points, valid, normals, ok, s)
 
 

@@ -50,6 +50,28 @@ def test_voxel_downsample_breaks_ties_by_input_order() -> None:
     assert voxel_downsample(far, 0.005).tolist() == [0, 5]
 
 
+def test_voxel_downsample_of_an_image_ordered_cloud_matches_the_per_voxel_rule() -> None:
+    # Row-major image order puts runs of consecutive points in one voxel (the sort then
+    # sees one key per run): the picks are still, per voxel, the nearest the centre at
+    # the quantised rank, then the first in the input, as a plain lexsort finds them.
+    rng = np.random.default_rng(3)
+    grid = plane_grid(60, 0.001).astype(np.float64)
+    grid[:, 2] += 0.0025 + rng.normal(0.0, 0.0005, len(grid))
+    voxel = 0.005
+    for points in (grid, grid[rng.permutation(len(grid))]):
+        scaled = points / voxel
+        cells = np.floor(scaled)
+        rank = (np.sum((scaled - cells - 0.5) ** 2, axis=1) * (1023 / 0.75)).astype(np.int64)
+        cell_id = np.unique(cells, axis=0, return_inverse=True)[1].ravel()
+        order = np.lexsort((np.arange(len(points)), rank, cell_id))
+        first = np.r_[True, cell_id[order][1:] != cell_id[order][:-1]]
+        expected = np.sort(order[first])
+        runs = np.count_nonzero(np.r_[True, cell_id[1:] != cell_id[:-1]])
+        np.testing.assert_array_equal(voxel_downsample(points, voxel), expected)
+        if points is grid:
+            assert runs < len(points) / 2  # the case the runs shorten
+
+
 def test_voxel_size_zero_keeps_everything() -> None:
     points = np.random.default_rng(1).normal(size=(10, 3))
     np.testing.assert_array_equal(voxel_downsample(points, 0.0), np.arange(10))
