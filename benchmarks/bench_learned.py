@@ -11,7 +11,10 @@ measurements on the same frames:
 1. Stages: ``Predictor.predict`` of the learned model (and of the analytic policy),
    with the PNG decode timed before it; medians and p99 of every stage.
 2. Server: ``POST /v1/predict`` through the real app in-process (``TestClient``: body
-   parsing, base64 + PNG decode, predict, response JSON; no socket), p50 and p99.
+   parsing, base64 + PNG decode, predict, response JSON; no socket), p50 and p99; then
+   the same requests to a real ``suction-grasp serve`` on 127.0.0.1 (rows "(real)": the
+   production uvicorn server in a child process, one keep-alive connection, send to the
+   last byte of the answer), which is what a robot controller next to the service sees.
 3. Points versus time: the network exported at several input sizes (weights untrained:
    timing only; the graph and its cost do not depend on the weights), whole predict
    and its stages at each size.
@@ -32,7 +35,7 @@ import sys
 import tempfile
 import time
 import warnings
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import replace
 from pathlib import Path
 
@@ -161,6 +164,44 @@ def print_stages(title: str, columns: dict[str, dict[str, list[float]]]) -> None
         print(row)
 
 
+def request_bodies(data: list[tuple[bytes, np.ndarray]], policy: str | None,
+                   intrinsics: CameraIntrinsics = INTRINSICS) -> list[bytes]:
+    """``POST /v1/predict`` bodies of the frames, as a robot controller sends them."""
+    bodies = []
+    for png, T_base_cam in data:
+        body = {
+            "depth": {"encoding": "png", "data": base64.b64encode(png).decode(), "scale": 0.001},
+            "intrinsics": {"fx": intrinsics.fx, "fy": intrinsics.fy, "cx": intrinsics.cx,
+                           "cy": intrinsics.cy, "width": intrinsics.width,
+                           "height": intrinsics.height},
+            "camera_to_base": T_base_cam.tolist(),
+            "top_k": 10,
+        }
+        if policy is not None:
+            body["policy"] = policy
+        bodies.append(json.dumps(body).encode())
+    return bodies
+
+
+def _time_posts(post: Callable[[bytes], tuple[int, str]], bodies: list[bytes], repeats: int
+                ) -> tuple[list[float], list[float]]:
+    """Wall milliseconds of each ``post(body)`` after one warm-up pass, and the route's own
+    ``timings_ms["total"]`` of each answer."""
+    for body in bodies:
+        post(body)
+    walls: list[float] = []
+    in_route: list[float] = []
+    for _ in range(repeats):
+        for body in bodies:
+            start = time.perf_counter()
+            status, text = post(body)
+            walls.append((time.perf_counter() - start) * 1e3)
+            if status != 200:
+                raise SystemExit(f"server answered {status}: {text}")
+            in_route.append(float(json.loads(text)["timings_ms"]["total"]))
+    return walls, in_route
+
+
 def time_server(model_dir: Path, data: list[tuple[bytes, np.ndarray]], repeats: int,
                 policy: str | None, intrinsics: CameraIntrinsics = INTRINSICS
                 ) -> tuple[list[float], list[float]]:
@@ -176,34 +217,41 @@ def time_server(model_dir: Path, data: list[tuple[bytes, np.ndarray]], repeats: 
     from service.api.app import create_app
     from service.settings import Settings
 
-    bodies = []
-    for png, T_base_cam in data:
-        body = {
-            "depth": {"encoding": "png", "data": base64.b64encode(png).decode(), "scale": 0.001},
-            "intrinsics": {"fx": intrinsics.fx, "fy": intrinsics.fy, "cx": intrinsics.cx,
-                           "cy": intrinsics.cy, "width": intrinsics.width,
-                           "height": intrinsics.height},
-            "camera_to_base": T_base_cam.tolist(),
-            "top_k": 10,
-        }
-        if policy is not None:
-            body["policy"] = policy
-        bodies.append(json.dumps(body).encode())
-    walls: list[float] = []
-    in_route: list[float] = []
+    bodies = request_bodies(data, policy, intrinsics)
     with TestClient(create_app(Settings(model_dir=model_dir, log_level="WARNING"))) as client:
         headers = {"content-type": "application/json"}
-        for body in bodies:
-            client.post("/v1/predict", content=body, headers=headers)
-        for _ in range(repeats):
-            for body in bodies:
-                start = time.perf_counter()
-                response = client.post("/v1/predict", content=body, headers=headers)
-                walls.append((time.perf_counter() - start) * 1e3)
-                if response.status_code != 200:
-                    raise SystemExit(f"server answered {response.status_code}: {response.text}")
-                in_route.append(float(response.json()["timings_ms"]["total"]))
-    return walls, in_route
+
+        def post(body: bytes) -> tuple[int, str]:
+            response = client.post("/v1/predict", content=body, headers=headers)
+            return response.status_code, response.text
+
+        return _time_posts(post, bodies, repeats)
+
+
+def time_real_server(model_dir: Path, data: list[tuple[bytes, np.ndarray]], repeats: int,
+                     policies: Sequence[str | None], intrinsics: CameraIntrinsics = INTRINSICS
+                     ) -> dict[str | None, tuple[list[float], list[float]]]:
+    """The same requests to a real ``suction-grasp serve`` of this checkout on 127.0.0.1
+    (``benchmarks/load.py``'s ``local_server``: the production uvicorn configuration, in
+    a child process), over one keep-alive HTTP connection, one request at a time: send
+    to the last byte of the answer, per policy."""
+    import httpx
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from load import local_server
+
+    out: dict[str | None, tuple[list[float], list[float]]] = {}
+    settings = {"MODEL_DIR": str(model_dir), "LOG_LEVEL": "WARNING"}
+    with local_server(settings) as server, httpx.Client(
+            base_url=server.url, timeout=60.0, trust_env=False,
+            headers={"content-type": "application/json"}) as client:
+        for policy in policies:
+            def post(body: bytes) -> tuple[int, str]:
+                response = client.post("/v1/predict", content=body)
+                return response.status_code, response.text
+
+            out[policy] = _time_posts(post, request_bodies(data, policy, intrinsics), repeats)
+    return out
 
 
 def export_network(num_points: int, out_dir: Path, preprocess: dict | None = None) -> Path:
@@ -250,7 +298,9 @@ def main(argv: list[str] | None = None) -> int:
                         "server run uses the server's own, 2)")
     parser.add_argument("--size", default=f"{WIDTH}x{HEIGHT}",
                         help="image size WxH (the focal length scales with the width)")
-    parser.add_argument("--no-server", action="store_true", help="skip the in-process server run")
+    parser.add_argument("--no-server", action="store_true", help="skip both server runs")
+    parser.add_argument("--no-real-server", action="store_true",
+                        help="skip the real server (suction-grasp serve on 127.0.0.1)")
     parser.add_argument("--plain", action="store_true",
                         help="also time the learned policy without its fast path (Open3D "
                         "normals of every point, plain FPS loop)")
@@ -314,17 +364,25 @@ def main(argv: list[str] | None = None) -> int:
                                    for k, v in col.items()} for name, col in columns.items()}
 
         if not args.no_server:
-            server: dict[str, dict[str, float]] = {}
-            for name, policy in (("learned", None), ("analytic", "analytic")):
-                walls, in_route = time_server(model_dir, data, args.repeats, policy,
-                                              intrinsics)
-                server[name] = {"p50": percentile(walls, 50), "p99": percentile(walls, 99),
-                                "route_p50": percentile(in_route, 50),
-                                "route_p99": percentile(in_route, 99)}
-            print("\nserver, POST /v1/predict in-process, decode to response (ms); 'route' = "
-                  "the answer's timings_ms.total (handler entry to response built)")
+            rows = (("learned", None), ("analytic", "analytic"))
+            measured: dict[str, tuple[list[float], list[float]]] = {
+                name: time_server(model_dir, data, args.repeats, policy, intrinsics)
+                for name, policy in rows}
+            if not args.no_real_server:
+                real = time_real_server(model_dir, data, args.repeats,
+                                        [policy for _, policy in rows], intrinsics)
+                measured.update({f"{name} (real)": real[policy] for name, policy in rows})
+            server: dict[str, dict[str, float]] = {
+                name: {"p50": percentile(walls, 50), "p99": percentile(walls, 99),
+                       "route_p50": percentile(in_route, 50),
+                       "route_p99": percentile(in_route, 99)}
+                for name, (walls, in_route) in measured.items()}
+            print("\nserver, POST /v1/predict, decode to response (ms): in-process "
+                  "(TestClient, no socket) and '(real)': suction-grasp serve on 127.0.0.1, "
+                  "one keep-alive connection, send to last byte; 'route' = the answer's "
+                  "timings_ms.total (handler entry to response built)")
             for name, figures in server.items():
-                print(f"  {name:<10} p50 {figures['p50']:7.1f}   p99 {figures['p99']:7.1f}"
+                print(f"  {name:<17} p50 {figures['p50']:7.1f}   p99 {figures['p99']:7.1f}"
                       f"   route p50 {figures['route_p50']:7.1f}   p99 {figures['route_p99']:7.1f}")
             report["server"] = server
 
