@@ -10,9 +10,12 @@ import numpy as np
 
 from model_export.labels.grasps import CAUSES
 from model_export.transfer.synthetic import FALLBACK_TRIES
+from service.predictor import LOW_CONFIDENCE_SCORE
 
 NO_GRASP = "no_grasp"
 FAILURE_CAUSES = (*CAUSES, NO_GRASP)
+#: A scene's objects are "mostly unseen" below this share of their pixels with depth.
+COVERAGE_SPLIT = 0.5
 
 
 def _mean(values: Iterable[float]) -> float | None:
@@ -66,6 +69,34 @@ def synthetic_rows(records: list[dict]) -> list[dict]:
     keys = sorted(groups, key=lambda k: (k[0], order.get(k[1], 3), k[2]))
     return [{"sensor": s, "kind": k, "policy": p, **synthetic_row(groups[(s, k, p)])}
             for s, k, p in keys]
+
+
+def breakdown_rows(records: list[dict]) -> list[dict]:
+    """Per (sensor, kind, policy): top-1 and within-3 success split two ways, to show
+    where the failures are. By the answer's own confidence: its best score at or above
+    the service's low-confidence threshold (``service.predictor.LOW_CONFIDENCE_SCORE``,
+    under which the answer warns the cell to re-image or ask for help) or not; and, for
+    single objects, by how much of the object the sensor read (``depth_coverage`` at or
+    above ``COVERAGE_SPLIT``, or below)."""
+    groups: dict[tuple[str, str, str, str], list[dict]] = defaultdict(list)
+    for r in records:
+        key = (r["sensor"], r["kind"], r["policy"])
+        confident = bool(r["num_grasps"]) and r["scores"][0] >= LOW_CONFIDENCE_SCORE
+        groups[(*key, "confident" if confident else "warned")].append(r)
+        if r["kind"] == "single" and r.get("depth_coverage") is not None:
+            seen = r["depth_coverage"] >= COVERAGE_SPLIT
+            groups[(*key, "seen" if seen else "mostly unseen")].append(r)
+    totals = Counter((r["sensor"], r["kind"], r["policy"]) for r in records)
+    order = {"confident": 0, "warned": 1, "seen": 2, "mostly unseen": 3}
+    rows = []
+    for key in sorted(groups, key=lambda k: (k[0], k[1] != "single", k[2], order[k[3]])):
+        part = groups[key]
+        row = synthetic_row(part)
+        rows.append({"sensor": key[0], "kind": key[1], "policy": key[2], "part": key[3],
+                     "scenes": len(part), "share": len(part) / totals[key[:3]],
+                     "top1_success": row["top1_success"],
+                     f"success_within_{FALLBACK_TRIES}": row[f"success_within_{FALLBACK_TRIES}"]})
+    return rows
 
 
 def per_object_rows(records: list[dict]) -> list[dict]:
@@ -154,6 +185,23 @@ def real_frame_table(records: list[dict]) -> str:
             cells += [top1, f"{answer['top5_off_object']} / {answer['num_grasps']}",
                       _num(best, "{:.2f}")]
         lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+PART_LABELS = {
+    "confident": f"best score ≥ {LOW_CONFIDENCE_SCORE} (no low-confidence warning)",
+    "warned": f"best score < {LOW_CONFIDENCE_SCORE}, or no grasp (the answer warns)",
+    "seen": f"object's pixels with depth ≥ {COVERAGE_SPLIT:.0%}",
+    "mostly unseen": f"object's pixels with depth < {COVERAGE_SPLIT:.0%}",
+}
+
+
+def breakdown_table(rows: list[dict]) -> str:
+    lines = ["| sensor | kind | policy | scenes where | scenes (share) | top-1 | within 3 |",
+             "|---" * 7 + "|"]
+    lines += [f"| {r['sensor']} | {r['kind']} | {r['policy']} | {PART_LABELS[r['part']]} "
+              f"| {r['scenes']} ({_pct(r['share'])}) | {_pct(r['top1_success'])} "
+              f"| {_pct(r[f'success_within_{FALLBACK_TRIES}'])} |" for r in rows]
     return "\n".join(lines)
 
 

@@ -121,6 +121,7 @@ def run_transfer(cfg: TransferConfig, out_dir: Path) -> dict:
         "sensor_models": sensor_description(),
         "synthetic_rows": rp.synthetic_rows(records),
         "per_object_rows": rp.per_object_rows(records),
+        "breakdown_rows": rp.breakdown_rows(records),
         "real_rows": rp.real_rows(real),
         "real_frames": [{"frame": f.name, "extrinsics": f.extrinsics,
                          "mask_source": f.mask_source} for f in frames],
@@ -152,6 +153,10 @@ def markdown(report: dict) -> str:
                rp.synthetic_table(report["synthetic_rows"]), "",
                "### Single objects, top-1 per object", "",
                rp.object_table(report["per_object_rows"]), ""]
+        if report.get("breakdown_rows"):
+            md += ["### Where the failures are: by the answer's confidence and by how "
+                   "much of the object the sensor read", "",
+                   rp.breakdown_table(report["breakdown_rows"]), ""]
     if report["real_rows"]:
         md += ["## Real frames", "", rp.real_table(report["real_rows"]), "",
                rp.real_frame_table(report["real_records"]), ""]

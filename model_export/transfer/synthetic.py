@@ -85,10 +85,20 @@ def evaluation_scene(index: int, kind: str, sensor: str, pool: tuple[str, ...],
     raise RuntimeError(f"{kind} scene {index}: no usable view in {MAX_ATTEMPTS} ({last})")
 
 
+def depth_coverage(item: EvalScene) -> float:
+    """Share of the objects' visible pixels (noiseless render) that have a reading in
+    the sensor's depth: what the sensor left of them (its hard-material rule takes most
+    of some objects)."""
+    visible = item.scene.instance_of_geometry(item.view.geometry) >= 0
+    read = visible & np.isfinite(item.depth_m) & (item.depth_m > 0)
+    return float(read.sum() / max(int(visible.sum()), 1))
+
+
 def scene_records(item: EvalScene, predictors: Mapping[str, Any], sensor: str
                   ) -> Iterator[dict]:
     """One record per policy: the answer's top grasps judged on the true meshes."""
     scene = item.scene
+    coverage = depth_coverage(item)
     for policy, predictor in predictors.items():
         answer = ask(predictor, policy, item.depth_m, scene.intrinsics, scene.T_base_cam)
         judged = judge_grasps(scene, answer.positions_m, answer.approaches)
@@ -114,6 +124,7 @@ def scene_records(item: EvalScene, predictors: Mapping[str, Any], sensor: str
             "top1_object": (scene.objects[judged.instance[0]].asset.object_id
                             if top is not None and judged.instance[0] >= 0 else None),
             "warnings": list(answer.warnings),
+            "depth_coverage": coverage,
             "total_ms": float(answer.timings_ms.get("total", float("nan"))),
             "top_k": TOP_K,
         }

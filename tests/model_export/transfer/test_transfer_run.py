@@ -39,6 +39,7 @@ def test_transfer_command_writes_tables_of_judged_answers(mesh_dir, tmp_path, ca
         assert set(r["objects"]) <= set(report["held_out_objects"])
         assert r["sensor_preset"] == "structured_light_1032x772"
         assert len(r["success"]) == r["num_grasps"] <= 5
+        assert 0.0 < r["depth_coverage"] <= 1.0
     rows = {(r["kind"], r["policy"]): r for r in report["synthetic_rows"]}
     single = rows[("single", "learned")]
     assert single["scenes"] == 1 and single["top1_success"] in (0.0, 1.0)
@@ -98,3 +99,30 @@ def test_comparison_table_sets_each_policy_before_beside_after():
     assert "| 100.0 % | 100.0 % |" in lines["single object, success within 3"]
     assert lines["clutter, success within 3"].endswith("| 100.0 % | 100.0 % | 0.0 % | 0.0 % |")
     assert "| 100.0 % (1) |" in lines["real frames, top-1 on an object (1 frames)"]
+
+
+def test_breakdown_splits_by_the_answers_confidence_and_the_objects_depth():
+    from model_export.transfer.report import breakdown_rows, breakdown_table
+    from service.predictor import LOW_CONFIDENCE_SCORE
+
+    def scene(success: list[bool], best: float, coverage: float) -> dict:
+        r = _record("single", "learned", success)
+        r.update(scores=[best] * len(success), depth_coverage=coverage)
+        return r
+
+    high, low = LOW_CONFIDENCE_SCORE + 0.1, LOW_CONFIDENCE_SCORE - 0.1
+    records = [scene([True], high, 0.9), scene([False, True], high, 0.8),
+               scene([False], low, 0.2), scene([], low, 0.1)]
+    rows = {r["part"]: r for r in breakdown_rows(records)}
+    assert set(rows) == {"confident", "warned", "seen", "mostly unseen"}
+    assert rows["confident"]["scenes"] == 2 and rows["confident"]["share"] == 0.5
+    assert rows["confident"]["top1_success"] == 0.5
+    assert rows["confident"]["success_within_3"] == 1.0
+    # No grasp at all is a warned answer, and a failure.
+    assert rows["warned"]["scenes"] == 2 and rows["warned"]["top1_success"] == 0.0
+    assert rows["seen"]["scenes"] == 2 and rows["mostly unseen"]["success_within_3"] == 0.0
+    clutter = _record("clutter", "learned", [True])
+    clutter.update(scores=[high], depth_coverage=0.1)
+    parts = {(r["kind"], r["part"]) for r in breakdown_rows([clutter])}
+    assert parts == {("clutter", "confident")}  # coverage splits single objects only
+    assert "| 2 (50.0 %) | 50.0 % | 100.0 % |" in breakdown_table(breakdown_rows(records))
