@@ -24,6 +24,12 @@ from pathlib import Path
 from typing import Any
 
 from model_export.commands import register_command, standalone_main
+from model_export.transfer.defaults import (
+    DEFAULT_CLUTTER_SCENES,
+    DEFAULT_SEED,
+    DEFAULT_SINGLE_SCENES,
+    TUNING_SEED,
+)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -46,16 +52,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                           help="comma-separated policies (default: learned,analytic)")
     transfer.add_argument("--sensor", default="second",
                           help="second, training, or both comma-separated (default: second)")
-    transfer.add_argument("--scenes-single", type=int, default=60,
-                          help="single-object scenes per sensor (default: 60)")
-    transfer.add_argument("--scenes-clutter", type=int, default=30,
-                          help="clutter scenes (3-6 objects) per sensor (default: 30)")
+    transfer.add_argument("--scenes-single", type=int, default=DEFAULT_SINGLE_SCENES,
+                          help="single-object scenes per sensor "
+                               f"(default: {DEFAULT_SINGLE_SCENES})")
+    transfer.add_argument("--scenes-clutter", type=int, default=DEFAULT_CLUTTER_SCENES,
+                          help="clutter scenes (3-6 objects) per sensor "
+                               f"(default: {DEFAULT_CLUTTER_SCENES})")
     transfer.add_argument("--real-frames", type=Path, default=None,
                           help="real frames folder (default: ../shared/data/depth; "
                                "'none' for none)")
     transfer.add_argument("--meshes", type=Path, default=None,
                           help="real mesh folder (default: ../shared/data/meshes)")
-    transfer.add_argument("--seed", type=int, default=None, help="scene seed (default: 2029)")
+    transfer.add_argument("--seed", type=int, default=None,
+                          help=f"scene seed (default: {DEFAULT_SEED}, the reporting scenes; "
+                               f"compare changes on {TUNING_SEED}, the tuning scenes)")
     transfer.add_argument("--no-segmentation", action="store_true",
                           help="skip the scene model's segmentation figures")
     transfer.add_argument("--baseline", type=Path, default=None,
@@ -69,7 +79,6 @@ def run_transfer_command(args: argparse.Namespace) -> int:
     from model_export.transfer.real_frames import DEFAULT_DEPTH_DIR
     from model_export.transfer.run import TransferConfig, run_transfer
     from model_export.transfer.segmentation import segmentation_table
-    from model_export.transfer.synthetic import DEFAULT_SEED
     from service.models import bundled_model_dir
 
     model = args.model if args.model is not None else bundled_model_dir()

@@ -22,12 +22,12 @@ from model_export.render.sensor import (
 )
 from model_export.scenes.cameras import SECOND_SENSOR_PRESET, SENSOR_PRESETS
 from model_export.transfer import report as rp
+from model_export.transfer.defaults import DEFAULT_SEED
 from model_export.transfer.heldout import held_out_real_meshes, model_split_seed
 from model_export.transfer.real_frames import DEFAULT_DEPTH_DIR, frame_records, load_real_frames
 from model_export.transfer.serving import TOP_K, serving_predictors
 from model_export.transfer.synthetic import (
     CLUTTER_OBJECTS,
-    DEFAULT_SEED,
     SENSORS,
     evaluation_scene,
     scene_records,

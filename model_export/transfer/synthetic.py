@@ -26,6 +26,7 @@ from model_export.render.raycast import RenderedView
 from model_export.render.sensor import DEPTH_UNIT_M, SensorModel
 from model_export.scenes.cameras import SECOND_SENSOR_PRESET, SENSOR_PRESETS, SensorPreset
 from model_export.scenes.scene import Scene, make_scene
+from model_export.transfer.defaults import DEFAULT_SEED
 from model_export.transfer.serving import TOP_K, ask
 
 logger = logging.getLogger(__name__)
@@ -40,7 +41,6 @@ CLUTTER_OBJECTS = (3, 6)
 MIN_VISIBLE_OBJECT_PIXELS = 200
 #: Tries counted for "success within N tries".
 FALLBACK_TRIES = 3
-DEFAULT_SEED = 2029
 
 
 def sensor_presets(sensor: str) -> tuple[SensorPreset, ...]:
