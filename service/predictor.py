@@ -57,6 +57,22 @@ LOW_CONFIDENCE_SCORE = 0.3
 INSTANCE_SPREAD_DECAY = 0.7
 
 
+#: An answer whose best grasp lies on an object with at least this share of its scene
+#: grid cells next to missing depth (``Instance.hole_fraction``) says the sensor read
+#: little of it: a shiny, dark or transparent surface leaves fragments whose centre of
+#: mass and seal are estimates. Chosen on the transfer evaluation's tuning scenes: of
+#: the learned answers it flags there, a third succeed; of the confident ones it leaves,
+#: 89 % (84 % before).
+UNSEEN_HOLE_FRACTION = 0.4
+UNSEEN_OBJECT_WARNING = "the sensor read little of the best grasp's object"
+
+
+def unseen_object_warning(hole_fraction: float) -> str:
+    return (f"{UNSEEN_OBJECT_WARNING}: {hole_fraction:.0%} of it borders missing depth (a "
+            "shiny, dark or transparent surface?), so its centre of mass and seal are "
+            "estimates; consider re-imaging the scene")
+
+
 def low_confidence_warning(best: float) -> str:
     return (f"the best grasp scores only {best:.2f} (below {LOW_CONFIDENCE_SCORE}): "
             "consider re-imaging the scene or asking for help before trying it")
@@ -178,6 +194,10 @@ class Predictor:
             timings["verify"] = _ms(start)
             start = time.perf_counter()
             grasps = self._postprocess(cloud, verified, params, warnings, cup_radius)
+            if grasps and 0 <= grasps[0].instance < len(scene.instances):
+                holes = scene.instances[grasps[0].instance].hole_fraction
+                if holes >= UNSEEN_HOLE_FRACTION:
+                    warnings.append(unseen_object_warning(holes))
             timings["postprocess"] = _ms(start)
         timings.setdefault("inference", 0.0)
         timings.setdefault("postprocess", 0.0)

@@ -10,7 +10,7 @@ import numpy as np
 
 from model_export.labels.grasps import CAUSES
 from model_export.transfer.synthetic import FALLBACK_TRIES
-from service.predictor import LOW_CONFIDENCE_SCORE
+from service.predictor import LOW_CONFIDENCE_SCORE, UNSEEN_OBJECT_WARNING
 
 NO_GRASP = "no_grasp"
 FAILURE_CAUSES = (*CAUSES, NO_GRASP)
@@ -75,13 +75,16 @@ def breakdown_rows(records: list[dict]) -> list[dict]:
     """Per (sensor, kind, policy): top-1 and within-3 success split two ways, to show
     where the failures are. By the answer's own confidence: its best score at or above
     the service's low-confidence threshold (``service.predictor.LOW_CONFIDENCE_SCORE``,
-    under which the answer warns the cell to re-image or ask for help) or not; and, for
+    under which the answer warns the cell to re-image or ask for help) and no warning
+    that the sensor read little of the best grasp's object, or not; and, for
     single objects, by how much of the object the sensor read (``depth_coverage`` at or
     above ``COVERAGE_SPLIT``, or below)."""
     groups: dict[tuple[str, str, str, str], list[dict]] = defaultdict(list)
     for r in records:
         key = (r["sensor"], r["kind"], r["policy"])
-        confident = bool(r["num_grasps"]) and r["scores"][0] >= LOW_CONFIDENCE_SCORE
+        confident = (bool(r["num_grasps"]) and r["scores"][0] >= LOW_CONFIDENCE_SCORE
+                     and not any(w.startswith(UNSEEN_OBJECT_WARNING)
+                                 for w in r.get("warnings", ())))
         groups[(*key, "confident" if confident else "warned")].append(r)
         if r["kind"] == "single" and r.get("depth_coverage") is not None:
             seen = r["depth_coverage"] >= COVERAGE_SPLIT
@@ -189,8 +192,10 @@ def real_frame_table(records: list[dict]) -> str:
 
 
 PART_LABELS = {
-    "confident": f"best score ≥ {LOW_CONFIDENCE_SCORE} (no low-confidence warning)",
-    "warned": f"best score < {LOW_CONFIDENCE_SCORE}, or no grasp (the answer warns)",
+    "confident": f"the answer does not warn (best score ≥ {LOW_CONFIDENCE_SCORE}, its "
+                 "object read)",
+    "warned": f"the answer warns (best score < {LOW_CONFIDENCE_SCORE}, no grasp, or the "
+              "sensor read little of the object)",
     "seen": f"object's pixels with depth ≥ {COVERAGE_SPLIT:.0%}",
     "mostly unseen": f"object's pixels with depth < {COVERAGE_SPLIT:.0%}",
 }

@@ -57,3 +57,24 @@ def test_a_low_best_score_says_so(predictor) -> None:
     out = predictor.predict(depth, INTR, T, PredictParams(top_k=3))
     assert out.grasps and out.grasps[0].score < 0.3
     assert any("re-imaging" in w for w in out.warnings)
+
+
+def test_an_object_the_sensor_read_little_of_is_warned_about(predictor) -> None:
+    # A box whose top reads nothing but scattered patches (a shiny lid): the answer says
+    # that the sensor read little of the object under its best grasp; the whole box
+    # does not.
+    from service.predictor import UNSEEN_OBJECT_WARNING
+
+    T = look_at(np.array([0.0, -0.2, 0.5]), np.zeros(3))
+    box = Box(center_m=(0.0, 0.0, 0.04), size_m=(0.14, 0.1, 0.08))
+    depth = render_depth(Scene(boxes=(box,)), INTR, T)
+    whole = predictor.predict(depth, INTR, T, PredictParams(top_k=3))
+    assert whole.grasps
+    assert not any(w.startswith(UNSEEN_OBJECT_WARNING) for w in whole.warnings)
+    top = np.isfinite(depth) & (depth < np.nanpercentile(depth, 30))
+    v, u = np.mgrid[0:depth.shape[0], 0:depth.shape[1]]
+    patches = ((u // 12) % 3 == 0) & ((v // 12) % 3 == 0)
+    holed = np.where(top & ~patches, np.nan, depth)
+    out = predictor.predict(holed, INTR, T, PredictParams(top_k=3))
+    assert out.grasps, out.warnings
+    assert any(w.startswith(UNSEEN_OBJECT_WARNING) for w in out.warnings), out.warnings
