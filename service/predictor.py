@@ -64,6 +64,11 @@ INSTANCE_SPREAD_DECAY = 0.7
 #: the learned answers it flags there, a third succeed; of the confident ones it leaves,
 #: 89 % (84 % before).
 UNSEEN_HOLE_FRACTION = 0.4
+#: Ranking weight of a candidate on such an object (its returned score stays its own):
+#: with an object the sensor read well beside it scoring comparably, that one is tried
+#: first. On the tuning scenes: learned clutter top-1 83.3 -> 86.7 %, every other
+#: figure the same (0.5 gave the same as 0.8).
+UNSEEN_RANK_WEIGHT = 0.8
 UNSEEN_OBJECT_WARNING = "the sensor read little of the best grasp's object"
 
 
@@ -193,7 +198,8 @@ class Predictor:
             warnings.extend(verified.warnings)
             timings["verify"] = _ms(start)
             start = time.perf_counter()
-            grasps = self._postprocess(cloud, verified, params, warnings, cup_radius)
+            grasps = self._postprocess(cloud, verified, params, warnings, cup_radius,
+                                       scene)
             if grasps and 0 <= grasps[0].instance < len(scene.instances):
                 holes = scene.instances[grasps[0].instance].hole_fraction
                 if holes >= UNSEEN_HOLE_FRACTION:
@@ -280,7 +286,7 @@ class Predictor:
 
     def _postprocess(
         self, cloud: Cloud, verified: VerifiedCandidates, params: PredictParams,
-        warnings: list[str], cup_radius_m: float,
+        warnings: list[str], cup_radius_m: float, scene: Scene | None = None,
     ) -> list[GraspResult]:
         if len(verified) == 0:
             warnings.append(WARN_NO_GRASPS)
@@ -293,8 +299,13 @@ class Predictor:
         # Without the request's min_separation no two grasps are closer than the cup's
         # radius: the second would seal on much the same surface as the first, so it is
         # no fallback for it (0 turns the thinning off).
+        rank_scores = scores
+        if scene is not None and scene.instances and UNSEEN_RANK_WEIGHT != 1.0:
+            unseen = np.array([inst.hole_fraction >= UNSEEN_HOLE_FRACTION
+                               for inst in scene.instances] + [False])
+            rank_scores = scores * np.where(unseen[verified.instance], UNSEEN_RANK_WEIGHT, 1.0)
         order = rank_grasps(
-            positions, approaches, scores,
+            positions, approaches, rank_scores,
             top_k=params.top_k,
             min_separation_m=(cup_radius_m if params.min_separation_m is None
                               else params.min_separation_m),

@@ -78,3 +78,37 @@ def test_an_object_the_sensor_read_little_of_is_warned_about(predictor) -> None:
     out = predictor.predict(holed, INTR, T, PredictParams(top_k=3))
     assert out.grasps, out.warnings
     assert any(w.startswith(UNSEEN_OBJECT_WARNING) for w in out.warnings), out.warnings
+
+
+def test_a_well_read_object_is_tried_before_a_comparable_one_the_sensor_read_little_of(
+        predictor) -> None:
+    # Two candidates scoring alike: the one on the fragmented object (most of its cells
+    # next to missing depth) is ranked after the other; each keeps its own score.
+    from types import SimpleNamespace
+
+    from service.geometry.preprocess import Cloud
+    from service.predictor import UNSEEN_HOLE_FRACTION, UNSEEN_RANK_WEIGHT
+    from service.scoring.verify import VerifiedCandidates
+
+    assert UNSEEN_RANK_WEIGHT < 1.0
+    positions = np.array([[0.0, 0.0, 0.5], [0.1, 0.0, 0.5]])
+    scores = np.array([0.6, 0.55])
+    assert scores[0] * UNSEEN_RANK_WEIGHT < scores[1] < scores[0]
+    verified = VerifiedCandidates(
+        positions, np.tile([0.0, 0.0, -1.0], (2, 1)), np.zeros((2, 2)), scores,
+        scores, np.ones(2), np.ones(2), np.ones(2), np.zeros(2, bool),
+        np.array([0, 1]), np.array([0, 1]))
+    cloud = Cloud(points_cam_m=positions.astype(np.float32),
+                  points_base_m=positions.astype(np.float32),
+                  normals_cam=np.tile(np.float32([0, 0, -1]), (2, 1)),
+                  normals_base=np.tile(np.float32([0, 0, -1]), (2, 1)),
+                  pixels_uv=np.zeros((2, 2), np.float32), T_base_cam=np.eye(4),
+                  frame="camera")
+    scene = SimpleNamespace(instances=(SimpleNamespace(hole_fraction=UNSEEN_HOLE_FRACTION),
+                                       SimpleNamespace(hole_fraction=0.0)))
+    grasps = predictor._postprocess(cloud, verified, PredictParams(top_k=2), [], 0.01,
+                                    scene)
+    assert [g.instance for g in grasps] == [1, 0]
+    assert [g.score for g in grasps] == [0.55, 0.6]
+    plain = predictor._postprocess(cloud, verified, PredictParams(top_k=2), [], 0.01)
+    assert [g.instance for g in plain] == [0, 1]
