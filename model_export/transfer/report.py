@@ -196,8 +196,8 @@ PART_LABELS = {
                  "object read)",
     "warned": f"the answer warns (best score < {LOW_CONFIDENCE_SCORE}, no grasp, or the "
               "sensor read little of the object)",
-    "seen": f"object's pixels with depth ≥ {COVERAGE_SPLIT:.0%}",
-    "mostly unseen": f"object's pixels with depth < {COVERAGE_SPLIT:.0%}",
+    "seen": f"object's pixels with depth ≥ {100 * COVERAGE_SPLIT:.0f} %",
+    "mostly unseen": f"object's pixels with depth < {100 * COVERAGE_SPLIT:.0f} %",
 }
 
 
