@@ -200,10 +200,6 @@ class Predictor:
             start = time.perf_counter()
             grasps = self._postprocess(cloud, verified, params, warnings, cup_radius,
                                        scene)
-            if grasps and 0 <= grasps[0].instance < len(scene.instances):
-                holes = scene.instances[grasps[0].instance].hole_fraction
-                if holes >= UNSEEN_HOLE_FRACTION:
-                    warnings.append(unseen_object_warning(holes))
             timings["postprocess"] = _ms(start)
         timings.setdefault("inference", 0.0)
         timings.setdefault("postprocess", 0.0)
@@ -296,16 +292,17 @@ class Predictor:
         normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
         positions = transform_points(cloud.T_base_cam, verified.positions_cam_m)
         approaches = -normals
+        # Each candidate's instance's share of cells next to missing depth (0 off every
+        # instance: the table's last entry, which instance -1 reads).
+        table = np.array([inst.hole_fraction
+                          for inst in (scene.instances if scene is not None else ())] + [0.0])
+        holes = table[np.where(verified.instance < len(table) - 1, verified.instance, -1)]
+        unseen = holes >= UNSEEN_HOLE_FRACTION
         # Without the request's min_separation no two grasps are closer than the cup's
         # radius: the second would seal on much the same surface as the first, so it is
         # no fallback for it (0 turns the thinning off).
-        rank_scores = scores
-        if scene is not None and scene.instances and UNSEEN_RANK_WEIGHT != 1.0:
-            unseen = np.array([inst.hole_fraction >= UNSEEN_HOLE_FRACTION
-                               for inst in scene.instances] + [False])
-            rank_scores = scores * np.where(unseen[verified.instance], UNSEEN_RANK_WEIGHT, 1.0)
         order = rank_grasps(
-            positions, approaches, rank_scores,
+            positions, approaches, scores * np.where(unseen, UNSEEN_RANK_WEIGHT, 1.0),
             top_k=params.top_k,
             min_separation_m=(cup_radius_m if params.min_separation_m is None
                               else params.min_separation_m),
@@ -320,6 +317,8 @@ class Predictor:
             return []
         if scores[order[0]] < LOW_CONFIDENCE_SCORE:
             warnings.append(low_confidence_warning(float(scores[order[0]])))
+        if unseen[order[0]]:
+            warnings.append(unseen_object_warning(float(holes[order[0]])))
         quaternions = grasp_quaternions(approaches[order])
         pregrasp = pregrasp_position(positions[order], approaches[order], self.standoff_m)
         return [

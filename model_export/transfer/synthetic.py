@@ -54,12 +54,15 @@ def sensor_presets(sensor: str) -> tuple[SensorPreset, ...]:
 @dataclass(frozen=True)
 class EvalScene:
     """A scene, its noiseless render, the sensor model drawn and its depth (metres,
-    NaN = no reading)."""
+    NaN = no reading); ``depth_coverage``, the share of the objects' visible pixels
+    (noiseless render) that have a reading: what the sensor left of them (its
+    hard-material rule takes most of some objects)."""
 
     scene: Scene
     view: RenderedView
     sensor: SensorModel
     depth_m: np.ndarray
+    depth_coverage: float
 
 
 def evaluation_scene(index: int, kind: str, sensor: str, pool: tuple[str, ...],
@@ -76,29 +79,21 @@ def evaluation_scene(index: int, kind: str, sensor: str, pool: tuple[str, ...],
             last = str(exc)
             continue
         view, model, depth_mm = observe(scene, rng)
-        visible = (depth_mm > 0) & (scene.instance_of_geometry(view.geometry) >= 0)
+        on_objects = scene.instance_of_geometry(view.geometry) >= 0
+        visible = (depth_mm > 0) & on_objects
         if int(visible.sum()) < MIN_VISIBLE_OBJECT_PIXELS:
             last = f"{int(visible.sum())} object pixels with depth"
             continue
         depth_m = np.where(depth_mm > 0, depth_mm * DEPTH_UNIT_M, np.nan).astype(np.float32)
-        return EvalScene(scene, view, model, depth_m)
+        return EvalScene(scene, view, model, depth_m,
+                         float(visible.sum() / max(int(on_objects.sum()), 1)))
     raise RuntimeError(f"{kind} scene {index}: no usable view in {MAX_ATTEMPTS} ({last})")
-
-
-def depth_coverage(item: EvalScene) -> float:
-    """Share of the objects' visible pixels (noiseless render) that have a reading in
-    the sensor's depth: what the sensor left of them (its hard-material rule takes most
-    of some objects)."""
-    visible = item.scene.instance_of_geometry(item.view.geometry) >= 0
-    read = visible & np.isfinite(item.depth_m) & (item.depth_m > 0)
-    return float(read.sum() / max(int(visible.sum()), 1))
 
 
 def scene_records(item: EvalScene, predictors: Mapping[str, Any], sensor: str
                   ) -> Iterator[dict]:
     """One record per policy: the answer's top grasps judged on the true meshes."""
     scene = item.scene
-    coverage = depth_coverage(item)
     for policy, predictor in predictors.items():
         answer = ask(predictor, policy, item.depth_m, scene.intrinsics, scene.T_base_cam)
         judged = judge_grasps(scene, answer.positions_m, answer.approaches)
@@ -124,7 +119,7 @@ def scene_records(item: EvalScene, predictors: Mapping[str, Any], sensor: str
             "top1_object": (scene.objects[judged.instance[0]].asset.object_id
                             if top is not None and judged.instance[0] >= 0 else None),
             "warnings": list(answer.warnings),
-            "depth_coverage": coverage,
+            "depth_coverage": item.depth_coverage,
             "total_ms": float(answer.timings_ms.get("total", float("nan"))),
             "top_k": TOP_K,
         }

@@ -27,7 +27,9 @@ def _two_boxes() -> EvalScene:
         preset.intrinsics(), camera, preset=preset)
     view, model, depth_mm = observe(scene, np.random.default_rng(0))
     depth_m = np.where(depth_mm > 0, depth_mm * DEPTH_UNIT_M, np.nan).astype(np.float32)
-    return EvalScene(scene, view, model, depth_m)
+    on_objects = scene.instance_of_geometry(view.geometry) >= 0
+    return EvalScene(scene, view, model, depth_m,
+                     float(((depth_mm > 0) & on_objects).sum() / on_objects.sum()))
 
 
 def test_two_separate_boxes_are_found_as_two_instances(tmp_path):
