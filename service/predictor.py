@@ -31,8 +31,14 @@ from service.policies import Policy, RequestAwarePolicy
 from service.pose.grasp_pose import DEFAULT_STANDOFF_M, grasp_quaternions, pregrasp_position
 from service.pose.ranking import rank_grasps
 from service.scene import Scene, SceneParams, build_scene
+from service.scene.model import UNSEEN_HOLE_FRACTION
 from service.scoring.points import PointQuery, all_invalid, score_points
-from service.scoring.verify import VerifiedCandidates, VerifyParams, verify_candidates
+from service.scoring.verify import (
+    VerifiedCandidates,
+    VerifyParams,
+    unseen_centre_candidates,
+    verify_candidates,
+)
 from service.types import (
     DEFAULT_CUP_RADIUS_M,
     GraspResult,
@@ -57,13 +63,11 @@ LOW_CONFIDENCE_SCORE = 0.3
 INSTANCE_SPREAD_DECAY = 0.7
 
 
-#: An answer whose best grasp lies on an object with at least this share of its scene
-#: grid cells next to missing depth (``Instance.hole_fraction``) says the sensor read
-#: little of it: a shiny, dark or transparent surface leaves fragments whose centre of
-#: mass and seal are estimates. Chosen on the transfer evaluation's tuning scenes: of
-#: the learned answers it flags there, a third succeed; of the confident ones it leaves,
-#: 89 % (84 % before).
-UNSEEN_HOLE_FRACTION = 0.4
+# An answer whose best grasp lies on an object the scene model calls unseen
+# (``Instance.unseen``: ``UNSEEN_HOLE_FRACTION`` of its grid cells next to missing
+# depth) says the sensor read little of it: a shiny, dark or transparent surface leaves
+# fragments whose centre of mass and seal are estimates.
+
 #: Ranking weight of a candidate on such an object (its returned score stays its own):
 #: with an object the sensor read well beside it scoring comparably, that one is tried
 #: first. On the tuning scenes: learned clutter top-1 83.3 -> 86.7 %, every other
@@ -194,7 +198,8 @@ class Predictor:
                 cloud, scene, np.asarray(result.indices), np.asarray(result.scores),
                 getattr(result, "normals_cam", None), cup_radius, self.verify_params,
                 exclude=params.exclude,
-            )
+            ).extended(unseen_centre_candidates(cloud, scene, cup_radius, self.verify_params,
+                                                exclude=params.exclude))
             warnings.extend(verified.warnings)
             timings["verify"] = _ms(start)
             start = time.perf_counter()

@@ -27,7 +27,11 @@ known from the image structure, so no KD-tree over the cloud is needed:
    an object against a wall) -- convex edges, such as a box's, keep one object whole.
 6. Per instance: its cloud rows, an estimated centre of mass (the visible surface
    extruded down to the support, on a grid in the support plane), its extent, and
-   whether the image border cuts it.
+   whether the image border cuts it. An instance the sensor read little of (at least
+   ``UNSEEN_HOLE_FRACTION`` of its cells next to missing depth: a shiny or dark
+   surface) also gets the centre of the holes it borders and the other such fragments
+   across them, the holes raised to the fragments' top (``hole_com_cam_m``): what is
+   missing there is most likely the rest of the same object.
 """
 
 from __future__ import annotations
@@ -68,6 +72,11 @@ WARN_NOTHING_ON_SUPPORT = (
 )
 
 _CAMERA_UP = np.array([0.0, -1.0, 0.0])
+#: An instance with at least this share of its grid cells next to missing depth
+#: (``Instance.hole_fraction``) is one the sensor read little of (``Instance.unseen``).
+#: Chosen on the transfer evaluation's tuning scenes: of the learned answers whose best
+#: grasp lies on such an object, a third succeed; of the others, 89 %.
+UNSEEN_HOLE_FRACTION = 0.4
 #: Support inliers the extent's convex hull is computed from at most.
 HULL_SUBSAMPLE = 1500
 #: Points tested against the hull's faces per block (bounds the (block, faces) matrix).
@@ -159,6 +168,9 @@ class SceneParams:
     #: The centre of mass is this blend of the footprint box's centre (1) and the
     #: extruded visible surface's (0).
     com_box_weight: float = 0.0
+    #: A fragment group with its holes (``Instance.hole_com_cam_m``) wider than this on
+    #: the support is not one object's missing part (a hole opening onto the background).
+    hole_group_max_extent_m: float = 0.3
     ransac_seed: int = 0
 
 
@@ -185,6 +197,22 @@ class Instance:
     #: same as ``com_cam_m`` when it touches none): where the centre would be if the
     #: segmentation had split one object.
     group_com_cam_m: np.ndarray | None = None
+    #: For an ``unseen`` instance, the centre of mass of it, the holes it borders (none
+    #: touching the image border) and the other unseen instances bordering them, the
+    #: holes' cells raised to the fragments' top: where the centre would be if the holes
+    #: were the rest of the object. None otherwise, or where that is wider than
+    #: ``SceneParams.hole_group_max_extent_m``.
+    hole_com_cam_m: np.ndarray | None = None
+    #: With ``hole_com_cam_m``: the point over that centre at the group's top (its
+    #: highest fragment), where a cup coming down would meet the object; and the
+    #: group's index (-1: none), the same for every instance of one group.
+    hole_top_cam_m: np.ndarray | None = None
+    hole_group: int = -1
+
+    @property
+    def unseen(self) -> bool:
+        """The sensor read little of it: ``hole_fraction`` >= ``UNSEEN_HOLE_FRACTION``."""
+        return self.hole_fraction >= UNSEEN_HOLE_FRACTION
 
 
 @dataclass(frozen=True)
@@ -695,6 +723,88 @@ def _touch_groups(grid: _Grid, labels: np.ndarray, num: int, link_m: float) -> n
     return connected_components(graph, directed=False)[1].astype(np.int64)
 
 
+def _hole_coms(grid: _Grid, labels: np.ndarray, num: int, unseen: np.ndarray,
+               heights: np.ndarray, local: np.ndarray, rays: np.ndarray,
+               support: Plane, basis: np.ndarray, border: np.ndarray,
+               params: SceneParams) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per instance (num,): the centre of mass (plane coords e1, e2, height; (num, 3))
+    of each ``unseen`` instance with the holes it borders (4-connected cells with no
+    reading, none touching ``border``) and the other unseen instances bordering them,
+    the group's top height (num,) and its group (num,) int64; NaN and -1 for the others
+    and where the group is wider than ``hole_group_max_extent_m``. A hole cell stands
+    for a column up to the group's top: its pixel's ray meets the plane at that height
+    above the support."""
+    out = np.full((num, 3), np.nan)
+    out_top = np.full(num, np.nan)
+    out_group = np.full(num, -1, dtype=np.int64)
+    holes, count = ndimage.label(~grid.valid)
+    if count == 0:
+        return out, out_top, out_group
+    # Holes touching the border open onto what the image does not show.
+    open_holes = np.unique(holes[border & (holes > 0)])
+    closed = np.ones(count + 1, dtype=bool)
+    closed[0] = False
+    closed[open_holes] = False
+    shifts = [((slice(None), slice(None, -1)), (slice(None), slice(1, None))),
+              ((slice(None, -1), slice(None)), (slice(1, None), slice(None)))]
+    pairs = []
+    for a, b in shifts:
+        for x, y in ((a, b), (b, a)):
+            la, hb = labels[x], holes[y]
+            sel = la >= 0
+            sel[sel] = unseen[la[sel]]
+            sel &= closed[hb]
+            pairs.append(np.stack([la[sel], num + hb[sel] - 1], axis=1))
+    edges = np.unique(np.concatenate(pairs), axis=0)
+    if len(edges) == 0:
+        return out, out_top, out_group
+    graph = coo_matrix((np.ones(len(edges), dtype=np.int8), (edges[:, 0], edges[:, 1])),
+                       shape=(num + count, num + count))
+    group = connected_components(graph, directed=False)[1]
+    linked = np.zeros(num + count, dtype=bool)
+    linked[edges.reshape(-1)] = True
+    lab_flat = labels.reshape(-1)
+    hole_flat = holes.reshape(-1)
+    on = lab_flat >= 0
+    on[on] = linked[lab_flat[on]]
+    gap = hole_flat > 0
+    gap[gap] = linked[num + hole_flat[gap] - 1]
+    cell_group = np.full(lab_flat.shape, -1, dtype=np.int64)
+    cell_group[on] = group[lab_flat[on]]
+    cell_group[gap] = group[num + hole_flat[gap] - 1]
+    groups, dense = np.unique(cell_group[on | gap], return_inverse=True)
+    ng = len(groups)
+    flat_h = heights.reshape(-1)
+    top = np.zeros(ng)
+    np.maximum.at(top, dense[on[on | gap]], np.maximum(flat_h[on], 0.0))
+    # The hole cells' rays meet the plane at their group's top: n . (t r) + d = top.
+    index = np.full(len(cell_group), -1, dtype=np.int64)
+    index[on | gap] = dense
+    r = rays.reshape(-1, 3)[gap]
+    level = top[index[gap]]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = (level - support.offset) / (r @ support.normal)
+    fine = np.isfinite(t) & (t > 0)
+    pts = np.concatenate([local[on], (r[fine] * t[fine, None]) @ basis.T])
+    hts = np.concatenate([flat_h[on], level[fine]])
+    owner = np.concatenate([index[on], index[gap][fine]])
+    com = _extruded_com(pts, hts, owner, ng, params.com_cell_m)
+    wide = np.zeros(ng, dtype=bool)
+    for axis in range(2):
+        lo = np.full(ng, np.inf)
+        hi = np.full(ng, -np.inf)
+        np.minimum.at(lo, owner, pts[:, axis])
+        np.maximum.at(hi, owner, pts[:, axis])
+        wide |= hi - lo > params.hole_group_max_extent_m
+    members = np.flatnonzero(linked[:num])
+    where = np.searchsorted(groups, group[members])
+    keep = ~wide[where]
+    out[members[keep]] = com[where[keep]]
+    out_top[members[keep]] = top[where[keep]]
+    out_group[members[keep]] = where[keep]
+    return out, out_top, out_group
+
+
 def _footprint_box(
     local_xy: np.ndarray, heights: np.ndarray, labels: np.ndarray, num: int
 ) -> np.ndarray:
@@ -999,6 +1109,18 @@ def build_scene(cloud: Cloud, params: SceneParams | None = None) -> Scene:
         hole_next[:-1, :] |= inval[1:, :]
         hole_next[1:, :] |= inval[:-1, :]
         holes = np.bincount(lab_flat[on & hole_next.reshape(-1)], minlength=num)
+        unseen = holes / np.maximum(cells, 1) >= UNSEEN_HOLE_FRACTION
+        hole_cam = hole_top_cam = np.full((num, 3), np.nan)
+        hole_group = np.full(num, -1, dtype=np.int64)
+        if support is not None and np.any(unseen) and cloud.intrinsics is not None:
+            hole_local, hole_top, hole_group = _hole_coms(
+                grid, grid_labels, num, unseen, heights, local,
+                strided_rays(cloud.intrinsics, grid.stride), support, basis, border, params)
+            found = hole_group >= 0
+            hole_cam = np.where(found[:, None], to_cam(np.nan_to_num(hole_local)), np.nan)
+            over_centre = np.column_stack([hole_local[:, :2], hole_top])
+            hole_top_cam = np.where(found[:, None], to_cam(np.nan_to_num(over_centre)),
+                                    np.nan)
         rows_sorted = np.argsort(row_labels, kind="stable")
         bounds = np.searchsorted(row_labels[rows_sorted], np.arange(num + 1))
         # Per instance, the span of its cells across up and its top: one sort by label.
@@ -1024,6 +1146,9 @@ def build_scene(cloud: Cloud, params: SceneParams | None = None) -> Scene:
                 num_cells=int(cells[k]),
                 hole_fraction=float(holes[k] / max(cells[k], 1)),
                 group_com_cam_m=group_cam[k].astype(np.float64),
+                hole_com_cam_m=hole_cam[k].copy() if hole_group[k] >= 0 else None,
+                hole_top_cam_m=hole_top_cam[k].copy() if hole_group[k] >= 0 else None,
+                hole_group=int(hole_group[k]),
             )
             for k in range(num))
         assert cloud.depth_m is not None and cloud.intrinsics is not None

@@ -22,6 +22,11 @@ prior of each cube of a cup's radius, so that they lie a cup's width apart) this
 
 Instances the image border cuts are not candidates while an uncut instance has one.
 
+``unseen_centre_candidates`` adds, for each group of fragments of an object the sensor
+read little of (``Instance.hole_group``), one candidate over the group's estimated
+centre of mass: it has no cloud row (``source_rows`` -1), no observed seal and a fixed
+score, and is tried after every candidate that scores more.
+
 Camera frame, metres, throughout.
 """
 
@@ -38,7 +43,7 @@ from service.geometry.normals import smallest_eigenvectors
 from service.geometry.preprocess import Cloud
 from service.geometry.transform import transform_points
 from service.pose.ranking import excluded_mask
-from service.scene import Scene
+from service.scene import Instance, Scene
 from service.scoring.suction import (
     DepthSurface,
     SuctionModelParams,
@@ -80,6 +85,16 @@ class VerifyParams:
     rim_on_objects_min: float = 0.75
     rim_samples: int = 16
     suction: SuctionModelParams = field(default_factory=SuctionModelParams)
+    #: Score of a candidate over the centre of an object the sensor read little of
+    #: (``unseen_centre_candidates``; 0: none). It cannot verify (no reading where the
+    #: cup would seal), so it is tried after every candidate scoring more and before
+    #: those scoring less; below the low-confidence score, the answer says so.
+    unseen_centre_score: float = 0.2
+    #: ... and only where the image holds readings at no more than this share of the
+    #: pixels within half a cup radius of that point: where the sensor did read the
+    #: spot, the observed candidates judge it (and a centre that falls on a reading of
+    #: something else is no object's missing part).
+    unseen_centre_max_read: float = 0.25
 
 
 @dataclass(frozen=True)
@@ -107,6 +122,20 @@ class VerifiedCandidates:
 
     def __len__(self) -> int:
         return int(self.scores.shape[0])
+
+    @staticmethod
+    def empty(warnings: tuple[str, ...] = ()) -> VerifiedCandidates:
+        none = np.zeros(0)
+        return VerifiedCandidates(np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 2)),
+                                  none, none, none, none, none, np.zeros(0, bool),
+                                  np.zeros(0, np.int64), np.zeros(0, np.int64), warnings)
+
+    def extended(self, other: VerifiedCandidates) -> VerifiedCandidates:
+        """These rows, then ``other``'s; the warnings of both."""
+        fields = ("positions_cam_m", "normals_cam", "pixels_uv", "scores", "prior", "seal",
+                  "wrench", "quality", "collision", "instance", "source_rows")
+        joined = {f: np.concatenate([getattr(self, f), getattr(other, f)]) for f in fields}
+        return VerifiedCandidates(**joined, warnings=self.warnings + other.warnings)
 
 
 
@@ -189,17 +218,28 @@ def footprint_normals(
     return normals
 
 
+#: Which centre ``contact_coms`` takes: the instance's own, that of its touch group, or
+#: that over the holes it borders (``Instance.hole_com_cam_m``).
+COM_SOURCES = ("instance", "group", "holes")
+
+
 def contact_coms(scene: Scene, instance: np.ndarray, contacts_cam_m: np.ndarray,
-                 *, group: bool = False) -> np.ndarray:
-    """(M, 3) centre of mass behind each contact: its instance's estimate (with
-    ``group``, that of the instance and those touching it), or, off every instance, a
-    point 2 cm below the contact along gravity (no lever arm to judge)."""
+                 *, source: str = "instance") -> np.ndarray:
+    """(M, 3) centre of mass behind each contact: its instance's estimate (``source``
+    "group": that of the instance and those touching it; "holes": that over the holes
+    it borders, where the instance has one), or, off every instance, a point 2 cm below
+    the contact along gravity (no lever arm to judge)."""
+    if source not in COM_SOURCES:
+        raise ValueError(f"source must be one of {COM_SOURCES}, got {source!r}")
     com = np.asarray(contacts_cam_m, dtype=np.float64) - 0.02 * scene.up_cam
     on = instance >= 0
     if np.any(on) and scene.instances:
-        table = np.stack([
-            inst.group_com_cam_m if group and inst.group_com_cam_m is not None
-            else inst.com_cam_m for inst in scene.instances])
+        def centre(inst: Instance) -> np.ndarray:
+            other = (inst.group_com_cam_m if source == "group"
+                     else inst.hole_com_cam_m if source == "holes" else None)
+            return inst.com_cam_m if other is None else other
+
+        table = np.stack([centre(inst) for inst in scene.instances])
         com[on] = table[instance[on]]
     return com
 
@@ -235,14 +275,15 @@ def score_observed(
         approaches = np.where(use[:, None], given, approaches)
     frames = suction_frames(approaches)
     seal = seal_scores(gathered, contacts, approaches, cup_radius_m, params, frames=frames)
-    # The wrench is judged about the instance's centre and about that of the group of
-    # instances it touches, and the worse counts: a fragment of an object the
-    # segmentation split must not look like a whole small object.
-    wrench = np.minimum(
-        wrench_scores(contacts, approaches, contact_coms(scene, instance, contacts),
-                      scene.gravity_cam, cup_radius_m, params, frames=frames),
-        wrench_scores(contacts, approaches, contact_coms(scene, instance, contacts, group=True),
-                      scene.gravity_cam, cup_radius_m, params, frames=frames))
+    # The wrench is judged about the instance's centre, that of the group of instances
+    # it touches and, for a fragment of an object the sensor read little of, that over
+    # the holes it borders; the worst counts: a fragment of an object the segmentation
+    # split, or the sensor left in pieces, must not look like a whole small object.
+    wrench = np.min([
+        wrench_scores(contacts, approaches, contact_coms(scene, instance, contacts,
+                                                         source=source),
+                      scene.gravity_cam, cup_radius_m, params, frames=frames)
+        for source in COM_SOURCES], axis=0)
     hits = np.zeros(len(contacts))
     if collision != "none" and obstacles is not None and len(contacts):
         check = np.ones(len(contacts), bool) if collision == "all" else seal * wrench > 0
@@ -505,11 +546,7 @@ def verify_candidates(
     rows, prior = rows[pick], prior[pick]
     num = len(rows)
     if num == 0:
-        empty = np.zeros(0)
-        return VerifiedCandidates(np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 2)),
-                                  empty, empty, empty, empty, empty, np.zeros(0, bool),
-                                  np.zeros(0, np.int64), np.zeros(0, np.int64),
-                                  tuple(warnings))
+        return VerifiedCandidates.empty(tuple(warnings))
     contacts = cloud.points_cam_m[rows].astype(np.float64)
     instance = scene.instance_labels[rows]
     base_normals = (np.asarray(normals_cam, dtype=np.float64)[pick] if normals_cam is not None
@@ -575,4 +612,90 @@ def verify_candidates(
         instance=instance,
         source_rows=rows,
         warnings=tuple(warnings),
+    )
+
+
+def _read_share(valid: np.ndarray, intrinsics: CameraIntrinsics, points_cam_m: np.ndarray,
+                radius_m: float) -> np.ndarray:
+    """(M,) share of the pixels within ``radius_m`` of each point (in front of the
+    camera), projected at its depth, that hold a reading in ``valid`` (H, W); 1 for a
+    point behind the camera or whose disc leaves the image."""
+    h, w = valid.shape
+    out = np.ones(len(points_cam_m))
+    uv = project(points_cam_m, intrinsics).reshape(-1, 2)
+    for i, ((u, v), z) in enumerate(zip(uv, points_cam_m[:, 2], strict=True)):
+        if not (z > 0 and np.isfinite(u) and np.isfinite(v)):
+            continue
+        r = max(1, int(math.ceil(radius_m * intrinsics.fx / z)))
+        u0, v0 = int(round(u)), int(round(v))
+        if u0 - r < 0 or v0 - r < 0 or u0 + r >= w or v0 + r >= h:
+            continue
+        dv, du = np.mgrid[-r:r + 1, -r:r + 1]
+        disc = du * du + dv * dv <= r * r
+        out[i] = float(valid[v0 - r:v0 + r + 1, u0 - r:u0 + r + 1][disc].mean())
+    return out
+
+
+def unseen_centre_candidates(
+    cloud: Cloud,
+    scene: Scene,
+    cup_radius_m: float,
+    params: VerifyParams | None = None,
+    *,
+    exclude: Sequence[ExcludeSphere] = (),
+) -> VerifiedCandidates:
+    """One candidate per group of fragments of an object the sensor read little of
+    (``Instance.hole_group``): the point over the group's centre of mass with its holes
+    at its top (``Instance.hole_top_cam_m``), the cup coming down against gravity,
+    scored ``params.unseen_centre_score``. Where the readings around a shiny or dark
+    lid are its edges only, every observed spot is far from its centre; this one is
+    not, though nothing there verifies its seal (seal 0, prior 0; the wrench about the
+    group's centre). Left out: a point whose pixels the sensor did read (more than
+    ``params.unseen_centre_max_read`` of them within half a cup radius), a cup body
+    hitting the observed scene, a point in an ``exclude`` sphere; the candidate stands
+    for the group's largest instance."""
+    params = params or VerifyParams()
+    if params.unseen_centre_score <= 0 or cloud.intrinsics is None:
+        return VerifiedCandidates.empty()
+    members: dict[int, Instance] = {}
+    for inst in scene.instances:
+        if inst.hole_group < 0 or inst.hole_top_cam_m is None or inst.cut_by_border:
+            continue
+        kept = members.get(inst.hole_group)
+        if kept is None or inst.num_cells > kept.num_cells:
+            members[inst.hole_group] = inst
+    if not members:
+        return VerifiedCandidates.empty()
+    chosen = list(members.values())
+    points = np.stack([np.asarray(inst.hole_top_cam_m, np.float64) for inst in chosen])
+    coms = np.stack([np.asarray(inst.hole_com_cam_m, np.float64) for inst in chosen])
+    up = np.asarray(scene.up_cam, np.float64)
+    approaches = np.tile(-up, (len(chosen), 1))
+    frames = suction_frames(approaches)
+    wrench = wrench_scores(points, approaches, coms, scene.gravity_cam, cup_radius_m,
+                           params.suction, frames=frames)
+    keep = points[:, 2] > 0
+    if cloud.valid_mask is not None:
+        keep &= _read_share(cloud.valid_mask, cloud.intrinsics, points,
+                            0.5 * cup_radius_m) <= params.unseen_centre_max_read
+    if scene.obstacles is not None and np.any(keep):
+        keep[keep] = ~collision_mask(scene.obstacles, points[keep], approaches[keep],
+                                     cup_radius_m, params.suction, frames=frames[keep])
+    if exclude and np.any(keep):
+        keep &= ~excluded_mask(transform_points(cloud.T_base_cam, points), exclude)
+    if not np.any(keep):
+        return VerifiedCandidates.empty()
+    count = int(keep.sum())
+    return VerifiedCandidates(
+        positions_cam_m=points[keep],
+        normals_cam=np.tile(up, (count, 1)),
+        pixels_uv=project(points[keep], cloud.intrinsics).reshape(-1, 2),
+        scores=np.full(count, params.unseen_centre_score),
+        prior=np.zeros(count),
+        seal=np.zeros(count),
+        wrench=wrench[keep],
+        quality=np.zeros(count),
+        collision=np.zeros(count, bool),
+        instance=np.array([inst.id for inst in chosen], np.int64)[keep],
+        source_rows=np.full(count, -1, np.int64),
     )

@@ -10,7 +10,7 @@ from service.geometry.camera import CameraIntrinsics
 from service.geometry.synthetic import Box, Scene, look_at, render_depth
 from service.policies.analytic import AnalyticPolicy
 from service.predictor import Predictor
-from service.types import PredictParams
+from service.types import ExcludeSphere, PredictParams
 
 INTR = CameraIntrinsics(fx=300.0, fy=300.0, cx=159.5, cy=119.5, width=320, height=240)
 
@@ -112,3 +112,78 @@ def test_a_well_read_object_is_tried_before_a_comparable_one_the_sensor_read_lit
     assert [g.score for g in grasps] == [0.55, 0.6]
     plain = predictor._postprocess(cloud, verified, PredictParams(top_k=2), [], 0.01)
     assert [g.instance for g in plain] == [0, 1]
+
+
+LID_BOX = Box(center_m=(0.0, 0.0, 0.04), size_m=(0.16, 0.12, 0.08))
+LID_T = look_at(np.array([0.0, -0.001, 0.6]), np.zeros(3))
+
+
+def _lid_read_in_patches(fractions: tuple[float, ...]) -> np.ndarray:
+    """``LID_BOX`` from straight above, its top reading only in small square patches
+    along its diagonal (at these fractions of its image extent): a shiny lid."""
+    depth = render_depth(Scene(boxes=(LID_BOX,)), INTR, LID_T)
+    top = np.isfinite(depth) & (depth < 0.6 - 0.06)
+    vv, uu = np.nonzero(top)
+    v, u = np.mgrid[0:depth.shape[0], 0:depth.shape[1]]
+    keep = np.zeros(depth.shape, dtype=bool)
+    for f in fractions:
+        cu = uu.min() + (uu.max() - uu.min()) * f
+        cv = vv.min() + (vv.max() - vv.min()) * f
+        keep |= (np.abs(u - cu) < 6) & (np.abs(v - cv) < 6)
+    return np.where(top & ~keep, np.nan, depth)
+
+
+def test_of_an_objects_fragments_the_one_over_its_centre_is_tried_first(predictor) -> None:
+    # A lid read only in three patches, two at corners and one at the centre: about the
+    # centre of the holes they border only the central patch holds the box level.
+    out = predictor.predict(_lid_read_in_patches((0.2, 0.5, 0.8)), INTR, LID_T,
+                            PredictParams(top_k=3))
+    assert out.grasps, out.warnings
+    np.testing.assert_allclose(out.grasps[0].position_m[:2], LID_BOX.center_m[:2], atol=0.02)
+    assert out.grasps[0].score > predictor.verify_params.unseen_centre_score
+
+
+def test_no_candidate_stands_in_for_a_centre_the_sensor_read() -> None:
+    # The same fragments form one group either way; where the centre patch reads, the
+    # observed candidates judge it and no unverified stand-in is added.
+    from service.geometry.preprocess import preprocess
+    from service.policies.analytic import ANALYTIC_PREPROCESS
+    from service.scene import build_scene
+    from service.scoring.verify import unseen_centre_candidates
+
+    for fractions, expected in (((0.2, 0.8), 1), ((0.2, 0.5, 0.8), 0)):
+        cloud = preprocess(_lid_read_in_patches(fractions), INTR, LID_T, ANALYTIC_PREPROCESS)
+        scene = build_scene(cloud)
+        assert len({inst.hole_group for inst in scene.instances if inst.hole_group >= 0}) == 1
+        assert len(unseen_centre_candidates(cloud, scene, 0.01)) == expected, fractions
+
+
+def test_a_lid_read_only_at_its_corners_is_tried_over_its_centre_first(predictor) -> None:
+    # Nothing verifies near the centre: the corner patches score low (far from it), and
+    # the candidate over the centre of the holes, at the patches' height, comes first
+    # with its own, unverified score; the answer says the sensor read little there.
+    from service.predictor import UNSEEN_OBJECT_WARNING
+    from service.scoring.verify import unseen_centre_candidates
+
+    depth = _lid_read_in_patches((0.2, 0.8))
+    out = predictor.predict(depth, INTR, LID_T, PredictParams(top_k=3))
+    assert out.grasps, out.warnings
+    first = out.grasps[0]
+    np.testing.assert_allclose(first.position_m, [0.0, 0.0, 0.08], atol=0.015)
+    np.testing.assert_allclose(first.approach, [0.0, 0.0, -1.0], atol=1e-6)
+    assert first.score == predictor.verify_params.unseen_centre_score
+    assert all(g.score < first.score for g in out.grasps[1:])
+    assert any(w.startswith(UNSEEN_OBJECT_WARNING) for w in out.warnings)
+    # A cell that excludes the spot (it failed there) gets the corners back.
+    again = predictor.predict(depth, INTR, LID_T, PredictParams(
+        top_k=3, exclude=(ExcludeSphere(np.array([0.0, 0.0, 0.08]), 0.02),)))
+    assert again.grasps
+    assert np.linalg.norm(again.grasps[0].position_m[:2]) > 0.03
+    # A well-read box gives no such candidate.
+    from service.geometry.preprocess import preprocess
+    from service.policies.analytic import ANALYTIC_PREPROCESS
+    from service.scene import build_scene
+
+    whole = render_depth(Scene(boxes=(LID_BOX,)), INTR, LID_T)
+    cloud = preprocess(whole, INTR, LID_T, ANALYTIC_PREPROCESS)
+    assert len(unseen_centre_candidates(cloud, build_scene(cloud), 0.01)) == 0

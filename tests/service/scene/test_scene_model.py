@@ -151,3 +151,51 @@ def test_box_mean_is_scipys_nearest_mode_uniform_filter():
             got = _box_mean(x, radius)
             assert got.dtype == np.float32 and got.shape == x.shape
             assert np.allclose(got, want, rtol=0, atol=1e-7)
+
+
+def _shiny_box_depth(keep_quarters: tuple[tuple[int, int], ...]):
+    """A box seen from straight above whose top reads only in the given quarters'
+    corner patches (a shiny lid: most of it reports nothing), on a well-read table."""
+    T = look_at(np.array([0.0, -0.001, 0.6]), np.zeros(3))
+    box = Box(center_m=(0.0, 0.0, 0.04), size_m=(0.16, 0.12, 0.08))
+    depth = render_depth(Scene(boxes=(box,)), INTR, T)
+    top = np.isfinite(depth) & (depth < 0.6 - 0.06)
+    vv, uu = np.nonzero(top)
+    u0, u1, v0, v1 = uu.min(), uu.max(), vv.min(), vv.max()
+    v, u = np.mgrid[0:depth.shape[0], 0:depth.shape[1]]
+    keep = np.zeros(depth.shape, dtype=bool)
+    for qu, qv in keep_quarters:
+        cu = u0 + (u1 - u0) * (0.15 + 0.7 * qu)
+        cv = v0 + (v1 - v0) * (0.15 + 0.7 * qv)
+        keep |= (np.abs(u - cu) < 14) & (np.abs(v - cv) < 14)
+    return np.where(top & ~keep, np.nan, depth), T, box
+
+
+def test_fragments_of_an_object_the_sensor_read_little_of_share_the_centre_of_their_holes():
+    # Two corner patches of a lid, the rest of it missing: each patch alone looks like a
+    # small object at the corner; with the holes they border the centre is the box's.
+    depth, T, box = _shiny_box_depth(((0, 0), (1, 1)))
+    scene = _scene(depth, T)
+    patches = [inst for inst in scene.instances if inst.unseen]
+    assert len(patches) == 2, [inst.hole_fraction for inst in scene.instances]
+    for inst in patches:
+        assert np.linalg.norm(inst.com_base_m[:2] - box.center_m[:2]) > 0.03
+        assert inst.hole_com_cam_m is not None
+        hole_base = T[:3, :3] @ inst.hole_com_cam_m + T[:3, 3]
+        np.testing.assert_allclose(hole_base[:2], box.center_m[:2], atol=0.015)
+        assert abs(hole_base[2] - box.center_m[2]) < 0.015
+
+
+def test_a_hole_opening_onto_the_image_border_is_not_an_objects_missing_part():
+    # The same patch with the missing lid joined to a strip of no readings that runs
+    # off the image: nothing bounds the hole, so it says nothing about the object.
+    depth, T, _ = _shiny_box_depth(((0, 0),))
+    rows = np.nonzero(np.isnan(depth).any(axis=1))[0]
+    depth[(rows.min() + rows.max()) // 2 - 3:(rows.min() + rows.max()) // 2 + 3, :] = np.nan
+    scene = _scene(depth, T)
+    patches = [inst for inst in scene.instances if inst.unseen]
+    assert patches
+    assert all(inst.hole_com_cam_m is None for inst in patches)
+    well_read = _scene(render_depth(SCENE, INTR, T_BASE_CAM))
+    assert all(not inst.unseen and inst.hole_com_cam_m is None
+               for inst in well_read.instances)
