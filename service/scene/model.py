@@ -745,49 +745,51 @@ def _hole_coms(grid: _Grid, labels: np.ndarray, num: int, unseen: np.ndarray,
     closed = np.ones(count + 1, dtype=bool)
     closed[0] = False
     closed[open_holes] = False
-    shifts = [((slice(None), slice(None, -1)), (slice(None), slice(1, None))),
-              ((slice(None, -1), slice(None)), (slice(1, None), slice(None)))]
-    pairs = []
-    for a, b in shifts:
+    # Graph nodes: instances 0..num-1, then holes num..num+count-1; an edge per
+    # fragment cell next to a closed hole's cell.
+    nodes = num + count
+    fragment = labels >= 0
+    fragment[fragment] = unseen[labels[fragment]]
+    closed_cell = closed[holes]
+    keys = []
+    for a, b in (((slice(None), slice(None, -1)), (slice(None), slice(1, None))),
+                 ((slice(None, -1), slice(None)), (slice(1, None), slice(None)))):
         for x, y in ((a, b), (b, a)):
-            la, hb = labels[x], holes[y]
-            sel = la >= 0
-            sel[sel] = unseen[la[sel]]
-            sel &= closed[hb]
-            pairs.append(np.stack([la[sel], num + hb[sel] - 1], axis=1))
-    edges = np.unique(np.concatenate(pairs), axis=0)
+            sel = fragment[x] & closed_cell[y]
+            keys.append(labels[x][sel].astype(np.int64) * nodes + num + holes[y][sel] - 1)
+    edges = np.unique(np.concatenate(keys))
     if len(edges) == 0:
         return out, out_top, out_group
-    graph = coo_matrix((np.ones(len(edges), dtype=np.int8), (edges[:, 0], edges[:, 1])),
-                       shape=(num + count, num + count))
+    ends = (edges // nodes, edges % nodes)
+    graph = coo_matrix((np.ones(len(edges), dtype=np.int8), ends), shape=(nodes, nodes))
     group = connected_components(graph, directed=False)[1]
-    linked = np.zeros(num + count, dtype=bool)
-    linked[edges.reshape(-1)] = True
+    linked = np.zeros(nodes, dtype=bool)
+    linked[ends[0]] = True
+    linked[ends[1]] = True
+    groups = np.unique(group[linked])
+    ng = len(groups)
+    dense = np.full(nodes, -1, dtype=np.int64)
+    dense[linked] = np.searchsorted(groups, group[linked])
     lab_flat = labels.reshape(-1)
     hole_flat = holes.reshape(-1)
-    on = lab_flat >= 0
-    on[on] = linked[lab_flat[on]]
-    gap = hole_flat > 0
-    gap[gap] = linked[num + hole_flat[gap] - 1]
-    cell_group = np.full(lab_flat.shape, -1, dtype=np.int64)
-    cell_group[on] = group[lab_flat[on]]
-    cell_group[gap] = group[num + hole_flat[gap] - 1]
-    groups, dense = np.unique(cell_group[on | gap], return_inverse=True)
-    ng = len(groups)
+    on = np.flatnonzero(lab_flat >= 0)
+    on = on[linked[lab_flat[on]]]
+    gap = np.flatnonzero(hole_flat > 0)
+    gap = gap[linked[num + hole_flat[gap] - 1]]
+    on_owner = dense[lab_flat[on]]
+    gap_owner = dense[num + hole_flat[gap] - 1]
     flat_h = heights.reshape(-1)
     top = np.zeros(ng)
-    np.maximum.at(top, dense[on[on | gap]], np.maximum(flat_h[on], 0.0))
+    np.maximum.at(top, on_owner, np.maximum(flat_h[on], 0.0))
     # The hole cells' rays meet the plane at their group's top: n . (t r) + d = top.
-    index = np.full(len(cell_group), -1, dtype=np.int64)
-    index[on | gap] = dense
     r = rays.reshape(-1, 3)[gap]
-    level = top[index[gap]]
+    level = top[gap_owner]
     with np.errstate(divide="ignore", invalid="ignore"):
         t = (level - support.offset) / (r @ support.normal)
     fine = np.isfinite(t) & (t > 0)
     pts = np.concatenate([local[on], (r[fine] * t[fine, None]) @ basis.T])
     hts = np.concatenate([flat_h[on], level[fine]])
-    owner = np.concatenate([index[on], index[gap][fine]])
+    owner = np.concatenate([on_owner, gap_owner[fine]])
     com = _extruded_com(pts, hts, owner, ng, params.com_cell_m)
     wide = np.zeros(ng, dtype=bool)
     for axis in range(2):
@@ -797,7 +799,7 @@ def _hole_coms(grid: _Grid, labels: np.ndarray, num: int, unseen: np.ndarray,
         np.maximum.at(hi, owner, pts[:, axis])
         wide |= hi - lo > params.hole_group_max_extent_m
     members = np.flatnonzero(linked[:num])
-    where = np.searchsorted(groups, group[members])
+    where = dense[members]
     keep = ~wide[where]
     out[members[keep]] = com[where[keep]]
     out_top[members[keep]] = top[where[keep]]
