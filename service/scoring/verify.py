@@ -95,6 +95,9 @@ class VerifyParams:
     #: spot, the observed candidates judge it (and a centre that falls on a reading of
     #: something else is no object's missing part).
     unseen_centre_max_read: float = 0.25
+    #: ... for at most this many groups, the largest first (a bound on the work a frame
+    #: of many fragments can cause; an answer has a handful of grasps).
+    unseen_centre_max: int = 16
 
 
 @dataclass(frozen=True)
@@ -653,7 +656,8 @@ def unseen_centre_candidates(
     group's centre). Left out: a point whose pixels the sensor did read (more than
     ``params.unseen_centre_max_read`` of them within half a cup radius), a cup body
     hitting the observed scene, a point in an ``exclude`` sphere; the candidate stands
-    for the group's largest instance."""
+    for the group's largest instance, and the ``params.unseen_centre_max`` groups with
+    the largest such instances are considered."""
     params = params or VerifyParams()
     if params.unseen_centre_score <= 0 or cloud.intrinsics is None:
         return VerifiedCandidates.empty()
@@ -666,7 +670,8 @@ def unseen_centre_candidates(
             members[inst.hole_group] = inst
     if not members:
         return VerifiedCandidates.empty()
-    chosen = list(members.values())
+    chosen = sorted(members.values(), key=lambda inst: -inst.num_cells)
+    chosen = chosen[: params.unseen_centre_max]
     points = np.stack([np.asarray(inst.hole_top_cam_m, np.float64) for inst in chosen])
     coms = np.stack([np.asarray(inst.hole_com_cam_m, np.float64) for inst in chosen])
     up = np.asarray(scene.up_cam, np.float64)

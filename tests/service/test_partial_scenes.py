@@ -158,6 +158,39 @@ def test_no_candidate_stands_in_for_a_centre_the_sensor_read() -> None:
         assert len(unseen_centre_candidates(cloud, scene, 0.01)) == expected, fractions
 
 
+def test_the_stand_in_candidates_are_bounded_largest_group_first() -> None:
+    # Two lids, each read only at two corners: a stand-in over each centre, and with a
+    # bound of one, only the one over the lid with the larger fragment.
+    from service.geometry.preprocess import preprocess
+    from service.policies.analytic import ANALYTIC_PREPROCESS
+    from service.scene import build_scene
+    from service.scoring.verify import VerifyParams, unseen_centre_candidates
+
+    lids = (Box(center_m=(-0.07, 0.0, 0.04), size_m=(0.11, 0.11, 0.08)),
+            Box(center_m=(0.07, 0.0, 0.04), size_m=(0.11, 0.11, 0.08)))
+    depth = render_depth(Scene(boxes=lids), INTR, LID_T)
+    v, u = np.mgrid[0:depth.shape[0], 0:depth.shape[1]]
+    keep = np.zeros(depth.shape, dtype=bool)
+    for lid, half in zip(lids, (7, 5), strict=True):
+        alone = render_depth(Scene(boxes=(lid,)), INTR, LID_T)
+        vv, uu = np.nonzero(np.isfinite(alone) & (alone < 0.6 - 0.06))
+        for f in (0.2, 0.8):
+            cu = uu.min() + (uu.max() - uu.min()) * f
+            cv = vv.min() + (vv.max() - vv.min()) * f
+            keep |= (np.abs(u - cu) < half) & (np.abs(v - cv) < half)
+    top = np.isfinite(depth) & (depth < 0.6 - 0.06)
+    cloud = preprocess(np.where(top & ~keep, np.nan, depth), INTR, LID_T, ANALYTIC_PREPROCESS)
+    scene = build_scene(cloud)
+    both = unseen_centre_candidates(cloud, scene, 0.01)
+    assert len(both) == 2
+    base = both.positions_cam_m @ LID_T[:3, :3].T + LID_T[:3, 3]
+    np.testing.assert_allclose(np.sort(base[:, 0]), [-0.07, 0.07], atol=0.015)
+    one = unseen_centre_candidates(cloud, scene, 0.01, VerifyParams(unseen_centre_max=1))
+    assert len(one) == 1
+    first = one.positions_cam_m @ LID_T[:3, :3].T + LID_T[:3, 3]
+    assert first[0, 0] < 0  # the lid whose patches are larger
+
+
 def test_a_lid_read_only_at_its_corners_is_tried_over_its_centre_first(predictor) -> None:
     # Nothing verifies near the centre: the corner patches score low (far from it), and
     # the candidate over the centre of the holes, at the patches' height, comes first
