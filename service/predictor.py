@@ -82,6 +82,16 @@ def unseen_object_warning(hole_fraction: float) -> str:
             "estimates; consider re-imaging the scene")
 
 
+STAND_IN_WARNING = "no depth reading backs grasp"
+
+
+def stand_in_warning(ranks: list[int]) -> str:
+    which = ", ".join(str(r) for r in ranks)
+    return (f"{STAND_IN_WARNING} rank {which}: it stands over the estimated centre of an "
+            "object the sensor read little of, at the height of the fragments it read; "
+            "approach it with a guarded move")
+
+
 def low_confidence_warning(best: float) -> str:
     return (f"the best grasp scores only {best:.2f} (below {LOW_CONFIDENCE_SCORE}): "
             "consider re-imaging the scene or asking for help before trying it")
@@ -324,6 +334,9 @@ class Predictor:
             warnings.append(low_confidence_warning(float(scores[order[0]])))
         if unseen[order[0]]:
             warnings.append(unseen_object_warning(float(holes[order[0]])))
+        stand_ins = [rank for rank, i in enumerate(order.tolist()) if verified.source_rows[i] < 0]
+        if stand_ins:
+            warnings.append(stand_in_warning(stand_ins))
         quaternions = grasp_quaternions(approaches[order])
         pregrasp = pregrasp_position(positions[order], approaches[order], self.standoff_m)
         return [

@@ -139,8 +139,11 @@ def test_of_an_objects_fragments_the_one_over_its_centre_is_tried_first(predicto
     out = predictor.predict(_lid_read_in_patches((0.2, 0.5, 0.8)), INTR, LID_T,
                             PredictParams(top_k=3))
     assert out.grasps, out.warnings
+    from service.predictor import STAND_IN_WARNING
+
     np.testing.assert_allclose(out.grasps[0].position_m[:2], LID_BOX.center_m[:2], atol=0.02)
     assert out.grasps[0].score > predictor.verify_params.unseen_centre_score
+    assert not any(w.startswith(STAND_IN_WARNING) for w in out.warnings)
 
 
 def test_no_candidate_stands_in_for_a_centre_the_sensor_read() -> None:
@@ -195,7 +198,7 @@ def test_a_lid_read_only_at_its_corners_is_tried_over_its_centre_first(predictor
     # Nothing verifies near the centre: the corner patches score low (far from it), and
     # the candidate over the centre of the holes, at the patches' height, comes first
     # with its own, unverified score; the answer says the sensor read little there.
-    from service.predictor import UNSEEN_OBJECT_WARNING
+    from service.predictor import STAND_IN_WARNING, UNSEEN_OBJECT_WARNING, stand_in_warning
     from service.scoring.verify import unseen_centre_candidates
 
     depth = _lid_read_in_patches((0.2, 0.8))
@@ -207,11 +210,15 @@ def test_a_lid_read_only_at_its_corners_is_tried_over_its_centre_first(predictor
     assert first.score == predictor.verify_params.unseen_centre_score
     assert all(g.score < first.score for g in out.grasps[1:])
     assert any(w.startswith(UNSEEN_OBJECT_WARNING) for w in out.warnings)
+    # The answer says which grasp no reading backs.
+    assert [w for w in out.warnings if w.startswith(STAND_IN_WARNING)] == [
+        stand_in_warning([0])]
     # A cell that excludes the spot (it failed there) gets the corners back.
     again = predictor.predict(depth, INTR, LID_T, PredictParams(
         top_k=3, exclude=(ExcludeSphere(np.array([0.0, 0.0, 0.08]), 0.02),)))
     assert again.grasps
     assert np.linalg.norm(again.grasps[0].position_m[:2]) > 0.03
+    assert not any(w.startswith(STAND_IN_WARNING) for w in again.warnings)
     # A well-read box gives no such candidate.
     from service.geometry.preprocess import preprocess
     from service.policies.analytic import ANALYTIC_PREPROCESS
