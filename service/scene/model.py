@@ -639,8 +639,10 @@ def _drop_flat(labels: np.ndarray, heights: np.ndarray, valid: np.ndarray,
                params: SceneParams) -> np.ndarray:
     """``labels`` without the instances that rise less than ``min_prominence_m`` above
     the cells around them (``prominence_ring_cells`` wide, valid, on no instance): a
-    bin floor that sags or ridges past the height band's floor, not an object. The
-    others keep their order, renumbered 0..K-1."""
+    bin floor that sags or ridges past the height band's floor, not an object. An
+    instance's top is the 90th percentile of its cells' heights: a few high cells at its
+    edge (a neighbour's side read there) do not lift a floor ridge. The others keep
+    their order, renumbered 0..K-1."""
     num = int(labels.max()) + 1 if labels.size else 0
     if num == 0:
         return labels
@@ -656,7 +658,7 @@ def _drop_flat(labels: np.ndarray, heights: np.ndarray, valid: np.ndarray,
         mine = labels[rows, cols] == k
         ring = ndimage.binary_dilation(mine, iterations=reach) & free[rows, cols]
         if ring.any():
-            top = float(np.max(heights[rows, cols][mine]))
+            top = float(np.percentile(heights[rows, cols][mine], 90))
             keep[k] = top - float(np.median(heights[rows, cols][ring])) >= params.min_prominence_m
     if keep.all():
         return labels

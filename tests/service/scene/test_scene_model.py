@@ -199,3 +199,21 @@ def test_a_hole_opening_onto_the_image_border_is_not_an_objects_missing_part():
     well_read = _scene(render_depth(SCENE, INTR, T_BASE_CAM))
     assert all(not inst.unseen and inst.hole_com_cam_m is None
                for inst in well_read.instances)
+
+
+def test_a_floor_ridge_with_a_few_high_cells_is_not_an_object():
+    # A plateau 5 mm above the table (a bin floor that sags around it), on it a 7 mm
+    # ridge with a small 8 mm stud: the ridge's top is 12 mm above the support, inside
+    # the height band, but it rises 7 mm above the floor around it; the stud's few
+    # cells must not make it an object. A 10 mm thin part on the same plateau stays one.
+    T = look_at(np.array([0.0, -0.001, 0.6]), np.zeros(3))
+    plateau = Box(center_m=(0.0, 0.0, 0.0025), size_m=(0.16, 0.16, 0.005))
+    ridge = Box(center_m=(-0.03, 0.0, 0.0085), size_m=(0.05, 0.08, 0.007))
+    stud = Box(center_m=(-0.03, 0.0, 0.016), size_m=(0.006, 0.006, 0.008))
+    part = Box(center_m=(0.045, 0.0, 0.01), size_m=(0.04, 0.08, 0.01))
+    depth = render_depth(Scene(boxes=(plateau, ridge, stud, part)), INTR, T)
+    scene = _scene(depth, T)
+    assert scene.support is not None and abs(scene.support.offset) < 1.0
+    centres = [T[:3, :3] @ inst.com_cam_m + T[:3, 3] for inst in scene.instances]
+    assert len(scene.instances) == 1, centres
+    np.testing.assert_allclose(centres[0][:2], part.center_m[:2], atol=0.01)
