@@ -734,8 +734,10 @@ def _hole_coms(grid: _Grid, labels: np.ndarray, num: int, unseen: np.ndarray,
     reading, none touching ``border``) and the other unseen instances bordering them,
     the group's top height (num,) and its group (num,) int64; NaN and -1 for the others
     and where the group is wider than ``hole_group_max_extent_m``. A hole cell stands
-    for a column up to the group's top: its pixel's ray meets the plane at that height
-    above the support."""
+    for a column up to the group's top, placed where its pixel's ray is at half that
+    height above the support: where along the column the ray meets the object is not
+    known (a lid at the top, an unread side lower down), and at the top every side
+    pixel seen obliquely would land toward the camera."""
     out = np.full((num, 3), np.nan)
     out_top = np.full(num, np.nan)
     out_group = np.full(num, -1, dtype=np.int64)
@@ -787,7 +789,7 @@ def _hole_coms(grid: _Grid, labels: np.ndarray, num: int, unseen: np.ndarray,
     r = rays.reshape(-1, 3)[gap]
     level = top[gap_owner]
     with np.errstate(divide="ignore", invalid="ignore"):
-        t = (level - support.offset) / (r @ support.normal)
+        t = (0.5 * level - support.offset) / (r @ support.normal)
     fine = np.isfinite(t) & (t > 0)
     pts = np.concatenate([local[on], (r[fine] * t[fine, None]) @ basis.T])
     hts = np.concatenate([flat_h[on], level[fine]])

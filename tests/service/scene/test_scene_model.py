@@ -217,3 +217,24 @@ def test_a_floor_ridge_with_a_few_high_cells_is_not_an_object():
     centres = [T[:3, :3] @ inst.com_cam_m + T[:3, 3] for inst in scene.instances]
     assert len(scene.instances) == 1, centres
     np.testing.assert_allclose(centres[0][:2], part.center_m[:2], atol=0.01)
+
+
+def test_an_unread_side_seen_obliquely_does_not_pull_the_centre_toward_the_camera():
+    # A tall box seen from the front and above, read only in a strip along its top's far
+    # edge: the holes are its top and its front side. A hole pixel's ray is taken at
+    # half the fragments' height (where along the column it meets the object is not
+    # known); at their top, the side's pixels would land 5 cm toward the camera.
+    T = look_at(np.array([0.0, -0.45, 0.55]), np.array([0.0, 0.0, 0.05]))
+    box = Box(center_m=(0.0, 0.0, 0.07), size_m=(0.09, 0.09, 0.14))
+    depth = render_depth(Scene(boxes=(box,)), INTR, T)
+    table = render_depth(Scene(boxes=()), INTR, T)
+    on_box = np.isfinite(depth) & (depth < table - 0.005)
+    vv, uu = np.nonzero(on_box)
+    v, u = np.mgrid[0:depth.shape[0], 0:depth.shape[1]]
+    strip = (np.abs(v - (vv.min() + 7)) < 4) & (u > uu.min() + 6) & (u < uu.max() - 6)
+    scene = _scene(np.where(on_box & ~strip, np.nan, depth), T)
+    fragments = [inst for inst in scene.instances if inst.hole_com_cam_m is not None]
+    assert fragments, [inst.hole_fraction for inst in scene.instances]
+    for inst in fragments:
+        centre = T[:3, :3] @ inst.hole_com_cam_m + T[:3, 3]
+        np.testing.assert_allclose(centre, box.center_m, atol=0.015)
