@@ -33,7 +33,7 @@ from PIL import Image
 from scipy import ndimage
 from scipy.spatial import Delaunay
 
-from service.geometry.camera import CameraIntrinsics, backproject
+from service.geometry.camera import CameraIntrinsics, backproject, pixels_in_mask
 from service.geometry.plane import dominant_plane
 
 #: The shared real-data folder relative to the repository root.
@@ -250,16 +250,8 @@ def load_real_frames(root: Path = DEFAULT_DEPTH_DIR) -> list[RealFrame]:
 
 def mask_hits(mask: np.ndarray, pixels_uv: np.ndarray) -> np.ndarray:
     """(K,) bool: each pixel (K, 2) [u, v] lies inside ``mask`` (outside the image or
-    NaN: False)."""
-    uv = np.asarray(pixels_uv, np.float64).reshape(-1, 2)
-    ok = np.isfinite(uv).all(axis=1)
-    u = np.where(ok, np.rint(uv[:, 0]), -1).astype(np.int64)
-    v = np.where(ok, np.rint(uv[:, 1]), -1).astype(np.int64)
-    h, w = mask.shape
-    inside = ok & (u >= 0) & (u < w) & (v >= 0) & (v < h)
-    out = np.zeros(len(uv), dtype=bool)
-    out[inside] = mask[v[inside], u[inside]]
-    return out
+    NaN: False); the service's own test (``geometry.camera.pixels_in_mask``)."""
+    return pixels_in_mask(mask, pixels_uv)
 
 
 _FRAME_SOURCE = re.compile(r"^[^/]+")

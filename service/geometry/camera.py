@@ -249,6 +249,20 @@ def backproject(
     return points_cam_m, pixels_uv
 
 
+def pixels_in_mask(mask: np.ndarray, pixels_uv: np.ndarray) -> np.ndarray:
+    """(K,) bool: each pixel (K, 2) [u, v], rounded, lies inside the image and inside
+    ``mask`` (H, W) bool; outside the image or NaN: False."""
+    uv = np.asarray(pixels_uv, np.float64).reshape(-1, 2)
+    ok = np.isfinite(uv).all(axis=1)
+    u = np.where(ok, np.rint(uv[:, 0]), -1).astype(np.int64)
+    v = np.where(ok, np.rint(uv[:, 1]), -1).astype(np.int64)
+    h, w = mask.shape
+    inside = ok & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+    out = np.zeros(len(uv), dtype=bool)
+    out[inside] = mask[v[inside], u[inside]]
+    return out
+
+
 def project(points_cam_m: np.ndarray, intrinsics: CameraIntrinsics) -> np.ndarray:
     """Project camera-frame points (N, 3), metres, to pixels (N, 2) [u, v] float64.
 

@@ -38,7 +38,8 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from service.geometry.camera import CameraIntrinsics, project
+from service.geometry.camera import CameraIntrinsics, pixels_in_mask, project
+from service.geometry.cloud import box_mask
 from service.geometry.normals import smallest_eigenvectors
 from service.geometry.preprocess import Cloud
 from service.geometry.transform import transform_points
@@ -646,6 +647,8 @@ def unseen_centre_candidates(
     params: VerifyParams | None = None,
     *,
     exclude: Sequence[ExcludeSphere] = (),
+    mask: np.ndarray | None = None,
+    workspace: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> VerifiedCandidates:
     """One candidate per group of fragments of an object the sensor read little of
     (``Instance.hole_group``): the point over the group's centre of mass with its holes
@@ -655,7 +658,9 @@ def unseen_centre_candidates(
     not, though nothing there verifies its seal (seal 0, prior 0; the wrench about the
     group's centre). Left out: a point whose pixels the sensor did read (more than
     ``params.unseen_centre_max_read`` of them within half a cup radius), a cup body
-    hitting the observed scene, a point in an ``exclude`` sphere; the candidate stands
+    hitting the observed scene, a point in an ``exclude`` sphere, outside the request's
+    ``mask`` (H, W) bool (its pixel) or ``workspace`` (min, max) base-frame box (as the
+    observed candidates, which come from the cloud those bound); the candidate stands
     for the group's largest instance, and the ``params.unseen_centre_max`` groups with
     the largest such instances are considered."""
     params = params or VerifyParams()
@@ -686,15 +691,21 @@ def unseen_centre_candidates(
     if scene.obstacles is not None and np.any(keep):
         keep[keep] = ~collision_mask(scene.obstacles, points[keep], approaches[keep],
                                      cup_radius_m, params.suction, frames=frames[keep])
+    base = transform_points(cloud.T_base_cam, points)
     if exclude and np.any(keep):
-        keep &= ~excluded_mask(transform_points(cloud.T_base_cam, points), exclude)
+        keep &= ~excluded_mask(base, exclude)
+    if workspace is not None:
+        keep &= box_mask(base, workspace[0], workspace[1])
+    pixels = project(points, cloud.intrinsics).reshape(-1, 2)
+    if mask is not None:
+        keep &= pixels_in_mask(mask, pixels)
     if not np.any(keep):
         return VerifiedCandidates.empty()
     count = int(keep.sum())
     return VerifiedCandidates(
         positions_cam_m=points[keep],
         normals_cam=np.tile(up, (count, 1)),
-        pixels_uv=project(points[keep], cloud.intrinsics).reshape(-1, 2),
+        pixels_uv=pixels[keep],
         scores=np.full(count, params.unseen_centre_score),
         prior=np.zeros(count),
         seal=np.zeros(count),

@@ -161,6 +161,25 @@ def test_no_candidate_stands_in_for_a_centre_the_sensor_read() -> None:
         assert len(unseen_centre_candidates(cloud, scene, 0.01)) == expected, fractions
 
 
+def test_a_stand_in_respects_the_requests_mask_and_workspace(predictor) -> None:
+    # The lid read at its corners, with a mask or a workspace that leaves its centre
+    # out: no grasp there (the observed candidates come from the bounded cloud, the
+    # stand-in must obey the same bounds).
+    depth = _lid_read_in_patches((0.2, 0.8))
+    free = predictor.predict(depth, INTR, LID_T, PredictParams(top_k=3))
+    centre = np.array([0.0, 0.0, 0.08])
+    assert np.linalg.norm(free.grasps[0].position_m - centre) < 0.015
+    mask = np.zeros(depth.shape, dtype=bool)
+    mask[:, :100] = True  # the lid's left part only
+    masked = predictor.predict(depth, INTR, LID_T, PredictParams(top_k=3, mask=mask))
+    assert all(mask[int(round(g.pixel_uv[1])), int(round(g.pixel_uv[0]))]
+               for g in masked.grasps)
+    box = PredictParams(top_k=3, workspace_min_base_m=np.array([-0.5, -0.5, -0.1]),
+                        workspace_max_base_m=np.array([-0.02, 0.5, 0.5]))
+    bounded = predictor.predict(depth, INTR, LID_T, box)
+    assert all(g.position_m[0] <= -0.02 for g in bounded.grasps)
+
+
 def test_the_stand_in_candidates_are_bounded_largest_group_first() -> None:
     # Two lids, each read only at two corners: a stand-in over each centre, and with a
     # bound of one, only the one over the lid with the larger fragment.
