@@ -209,7 +209,7 @@ class Predictor:
                 getattr(result, "normals_cam", None), cup_radius, self.verify_params,
                 exclude=params.exclude,
             ).extended(unseen_centre_candidates(cloud, scene, cup_radius, self.verify_params,
-                                                exclude=params.exclude, mask=params.mask,
+                                                mask=params.mask,
                                                 workspace=_workspace(params)))
             warnings.extend(verified.warnings)
             timings["verify"] = _ms(start)

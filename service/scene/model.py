@@ -30,8 +30,8 @@ known from the image structure, so no KD-tree over the cloud is needed:
    whether the image border cuts it. An instance the sensor read little of (at least
    ``UNSEEN_HOLE_FRACTION`` of its cells next to missing depth: a shiny or dark
    surface) also gets the centre of the holes it borders and the other such fragments
-   across them, the holes raised to the fragments' top (``hole_com_cam_m``): what is
-   missing there is most likely the rest of the same object.
+   across them, each hole cell a column up to the fragments' top (``hole_com_cam_m``):
+   what is missing there is most likely the rest of the same object.
 """
 
 from __future__ import annotations
@@ -198,9 +198,9 @@ class Instance:
     #: segmentation had split one object.
     group_com_cam_m: np.ndarray | None = None
     #: For an ``unseen`` instance, the centre of mass of it, the holes it borders (none
-    #: touching the image border) and the other unseen instances bordering them, the
-    #: holes' cells raised to the fragments' top: where the centre would be if the holes
-    #: were the rest of the object. None otherwise, or where that is wider than
+    #: touching the image border) and the other unseen instances bordering them, each
+    #: hole cell a column up to the fragments' top: where the centre would be if the
+    #: holes were the rest of the object. None otherwise, or where that is wider than
     #: ``SceneParams.hole_group_max_extent_m``.
     hole_com_cam_m: np.ndarray | None = None
     #: With ``hole_com_cam_m``: the point over that centre at the group's top (its
@@ -785,7 +785,7 @@ def _hole_coms(grid: _Grid, labels: np.ndarray, num: int, unseen: np.ndarray,
     flat_h = heights.reshape(-1)
     top = np.zeros(ng)
     np.maximum.at(top, on_owner, np.maximum(flat_h[on], 0.0))
-    # The hole cells' rays meet the plane at their group's top: n . (t r) + d = top.
+    # Each hole cell's ray at half its group's top: n . (t r) + d = top / 2.
     r = rays.reshape(-1, 3)[gap]
     level = top[gap_owner]
     with np.errstate(divide="ignore", invalid="ignore"):

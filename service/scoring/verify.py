@@ -34,7 +34,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field, fields, replace
 
 import numpy as np
 
@@ -136,9 +136,8 @@ class VerifiedCandidates:
 
     def extended(self, other: VerifiedCandidates) -> VerifiedCandidates:
         """These rows, then ``other``'s; the warnings of both."""
-        fields = ("positions_cam_m", "normals_cam", "pixels_uv", "scores", "prior", "seal",
-                  "wrench", "quality", "collision", "instance", "source_rows")
-        joined = {f: np.concatenate([getattr(self, f), getattr(other, f)]) for f in fields}
+        joined = {f.name: np.concatenate([getattr(self, f.name), getattr(other, f.name)])
+                  for f in fields(self) if f.name != "warnings"}
         return VerifiedCandidates(**joined, warnings=self.warnings + other.warnings)
 
 
@@ -646,7 +645,6 @@ def unseen_centre_candidates(
     cup_radius_m: float,
     params: VerifyParams | None = None,
     *,
-    exclude: Sequence[ExcludeSphere] = (),
     mask: np.ndarray | None = None,
     workspace: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> VerifiedCandidates:
@@ -658,9 +656,10 @@ def unseen_centre_candidates(
     not, though nothing there verifies its seal (seal 0, prior 0; the wrench about the
     group's centre). Left out: a point whose pixels the sensor did read (more than
     ``params.unseen_centre_max_read`` of them within half a cup radius), a cup body
-    hitting the observed scene, a point in an ``exclude`` sphere, outside the request's
-    ``mask`` (H, W) bool (its pixel) or ``workspace`` (min, max) base-frame box (as the
-    observed candidates, which come from the cloud those bound); the candidate stands
+    hitting the observed scene, a point outside the request's ``mask`` (H, W) bool (its
+    pixel) or ``workspace`` (min, max) base-frame box (as the observed candidates, which
+    come from the cloud those bound; ``exclude`` spheres are ranking's, for every
+    candidate); the candidate stands
     for the group's largest instance, and the ``params.unseen_centre_max`` groups with
     the largest such instances are considered."""
     params = params or VerifyParams()
@@ -691,11 +690,9 @@ def unseen_centre_candidates(
     if scene.obstacles is not None and np.any(keep):
         keep[keep] = ~collision_mask(scene.obstacles, points[keep], approaches[keep],
                                      cup_radius_m, params.suction, frames=frames[keep])
-    base = transform_points(cloud.T_base_cam, points)
-    if exclude and np.any(keep):
-        keep &= ~excluded_mask(base, exclude)
     if workspace is not None:
-        keep &= box_mask(base, workspace[0], workspace[1])
+        keep &= box_mask(transform_points(cloud.T_base_cam, points), workspace[0],
+                         workspace[1])
     pixels = project(points, cloud.intrinsics).reshape(-1, 2)
     if mask is not None:
         keep &= pixels_in_mask(mask, pixels)
