@@ -39,6 +39,7 @@ from model_export.evaluate import evaluate_network, network_rows
 from model_export.losses import total_loss
 from model_export.metrics import precision_recall_curve
 from model_export.nets.grasp_net import GraspTrainModule
+from model_export.nets.pointnet2 import CONTEXT_CHANNELS
 from model_export.nets.samplers import relaxation_bound
 from model_export.plots import plot_loss_curves, plot_precision_recall
 from model_export.train_data import (
@@ -170,10 +171,32 @@ def _bundle_state(path: str | Path, cfg: TrainConfig) -> dict[str, torch.Tensor]
     return state
 
 
+#: The stem's first layer: the only tensor whose input width the object context changes.
+STEM_WEIGHT = "net.backbone.stem.linears.0.weight"
+
+
+def _widened_stem(own: dict[str, torch.Tensor], saved: dict[str, torch.Tensor]
+                  ) -> dict[str, torch.Tensor]:
+    """The stem's first weight of a network without the object-context input, widened to a
+    run with it: the saved columns first (xyz, normals: the stem's input order), zeros
+    for the context channels, so the run starts at the saved network's function and
+    learns from there how to use the context."""
+    mine, theirs = own.get(STEM_WEIGHT), saved.get(STEM_WEIGHT)
+    if (mine is None or theirs is None or mine.ndim != 2 or theirs.ndim != 2
+            or mine.shape[0] != theirs.shape[0]
+            or mine.shape[1] - theirs.shape[1] != CONTEXT_CHANNELS):
+        return {}
+    widened = torch.zeros_like(mine)
+    widened[:, :theirs.shape[1]] = theirs
+    return {STEM_WEIGHT: widened}
+
+
 def initialise_from(module: GraspTrainModule, path: str | Path, cfg: TrainConfig | None = None
                     ) -> int:
     """Copy into ``module`` every tensor of checkpoint ``path`` whose name and shape
-    match (``TrainConfig.init_from``); returns how many were copied.
+    match (``TrainConfig.init_from``); returns how many were copied. A run with the
+    object-context input starts from a network without it: the stem's first weight
+    gets zero columns for the context (``_widened_stem``), the same function at step 0.
 
     ``path`` may also be a model bundle directory: its network is rebuilt from the graph
     (``model_export.import_bundle``, calibrated on ``cfg``'s training scenes) and must be
@@ -194,6 +217,7 @@ def initialise_from(module: GraspTrainModule, path: str | Path, cfg: TrainConfig
         saved = torch.load(path, map_location="cpu", weights_only=False)["model"]
     own = module.state_dict()
     matching = {k: v for k, v in saved.items() if k in own and own[k].shape == v.shape}
+    matching.update(_widened_stem(own, saved))
     if bundle:
         differ = [k for k in own if k.startswith(NET_PREFIX) and k not in matching]
         if differ:

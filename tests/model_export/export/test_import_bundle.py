@@ -165,6 +165,31 @@ def test_init_from_a_bundle_starts_the_run_at_the_bundled_network(small_checkpoi
         initialise_from(GraspTrainModule(other), tmp_path / "bundle", other)
 
 
+def test_a_context_run_starts_from_a_bundle_without_the_context(small_checkpoint,
+                                                               small_bundle, tmp_path):
+    original, cfg, _ = load_checkpoint_network(small_checkpoint)
+    shutil.copytree(small_bundle, tmp_path / "bundle")
+    run = cfg.model_copy(update={
+        "data": cfg.data.model_copy(update={"kind": "procedural"}),
+        "backbone": cfg.backbone.model_copy(update={"context_features": True}),
+        "init_from": str(tmp_path / "bundle")})
+    module = GraspTrainModule(run)
+    # Every tensor is copied, the stem's first one widened by zero context columns.
+    assert initialise_from(module, tmp_path / "bundle", run) == len(original.state_dict())
+    points, normals = _batch(synthetic_scenes(cfg.backbone.num_points, 2, seed=9))
+    context = torch.randn(points.shape[0], points.shape[1], 8)
+    module.eval()
+    with torch.no_grad():
+        got = module.net(points, normals, context)[0]
+        assert torch.allclose(got, original(points, normals)[0], atol=1e-5)
+    # The context columns are trainable: a step on them changes the output.
+    stem = module.net.backbone.stem.linears[0].weight
+    assert stem.shape[1] == 14 and torch.count_nonzero(stem[:, 6:]) == 0
+    with torch.no_grad():
+        stem[:, 6:] += 0.1
+        assert not torch.allclose(module.net(points, normals, context)[0], got, atol=1e-5)
+
+
 def test_cli_writes_a_checkpoint_and_names_what_went_wrong(small_bundle, tmp_path, capsys):
     shutil.copytree(small_bundle, tmp_path / "bundle")
     out = tmp_path / "ck" / "imported.pt"
