@@ -291,7 +291,7 @@ class LearnedPolicy:
         # thread while this one builds the scene model's per-instance part, which
         # verification needs next (the same answers as in sequence; one of the two cores
         # is otherwise idle while the network runs). A model taking object context has
-        # needed that part already.
+        # needed only the instances' centres and extents (``Scene.centres``) before it.
         start = time.perf_counter()
         job = network_threads().submit(self.bundle.session.run, points_m, normals, context)
         complete_scene(scene, timings)

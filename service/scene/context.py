@@ -9,7 +9,7 @@ the network frame (base frame, +z up):
 channels   meaning
 =========  =======================================================================
 0, 1, 2    offset from the point to its instance's estimated centre of mass
-           (``Instance.com_cam_m`` rotated into the network frame), metres
+           (``Scene.centres``, as ``Instance.com_cam_m``, rotated into the network frame), metres
 3          height of the point above the support (``Scene.height_m``), metres
 4, 5       the instance's footprint on the support, larger then smaller side,
            metres (sorted, so a rotation about up does not change them)
@@ -55,15 +55,17 @@ def object_context(
     """
     rows = np.asarray(rows, dtype=np.int64).reshape(-1)
     out = np.zeros((len(rows), CONTEXT_CHANNELS), dtype=np.float32)
-    if len(rows) == 0 or not scene.instances:
+    # Only the centres and extents (``Scene.centres``): the rest of the per-instance part
+    # can be built while the network runs.
+    centres = scene.centres
+    com_cam, extent = centres.com_cam_m, centres.extent_m
+    if len(rows) == 0 or not len(com_cam):
         return out
     labels = np.asarray(scene.instance_labels, dtype=np.int64)[rows]
-    on = (labels >= 0) & (labels < len(scene.instances))
+    on = (labels >= 0) & (labels < len(com_cam))
     if not on.any():
         return out
     R = np.asarray(R_net_cam, dtype=np.float64).reshape(3, 3)
-    com_cam = np.stack([np.asarray(i.com_cam_m, np.float64) for i in scene.instances])
-    extent = np.stack([np.asarray(i.extent_m, np.float64) for i in scene.instances])
     lab = labels[on]
     pts = np.asarray(points_cam_m, dtype=np.float64)[rows[on]]
     out[on, 0:3] = (com_cam[lab] - pts) @ R.T

@@ -216,6 +216,19 @@ class Instance:
 
 
 @dataclass(frozen=True)
+class InstanceCentres:
+    """Each instance's estimated centre of mass and extent, row k for instance k:
+    ``com_cam_m`` / ``com_base_m`` (num, 3) float64, ``extent_m`` (num, 3) float64 (as
+    ``Instance``). The first part of the per-instance model, built on its own: what the
+    network's object context needs (``service.scene.context``), so a policy can build it
+    before the network and the rest while the network runs."""
+
+    com_cam_m: np.ndarray
+    com_base_m: np.ndarray
+    extent_m: np.ndarray
+
+
+@dataclass(frozen=True)
 class SceneObjects:
     """The per-instance part of a scene: ``instances``; ``obstacles``, every grid
     reading queried through the grid for collision checks; ``surface``, the observed
@@ -255,6 +268,17 @@ class Scene:
     #: no surfaces (the probe ``build_scene`` makes for its own lookups).
     objects_builder: Callable[[], SceneObjects] | None = field(
         default=None, repr=False, compare=False)
+    #: Builds ``centres`` on first use (``objects_builder`` uses it too); None: none.
+    centres_builder: Callable[[], InstanceCentres] | None = field(
+        default=None, repr=False, compare=False)
+
+    @cached_property
+    def centres(self) -> InstanceCentres:
+        """Every instance's estimated centre of mass and extent (``InstanceCentres``),
+        without the rest of the per-instance part."""
+        if self.centres_builder is None:
+            return InstanceCentres(np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 3)))
+        return self.centres_builder()
 
     @cached_property
     def _objects(self) -> SceneObjects:
@@ -1073,15 +1097,49 @@ def build_scene(cloud: Cloud, params: SceneParams | None = None) -> Scene:
     if len(in_roi):
         row_labels[in_roi] = probe.instance_at_pixels(cloud.pixels_uv[in_roi])
 
-    def objects() -> SceneObjects:
-        """Per instance: centre of mass, extent, border, holes; the surfaces."""
-        lab_flat = grid_labels.reshape(-1)
-        on = lab_flat >= 0
+    lab_flat = grid_labels.reshape(-1)
+    on = lab_flat >= 0
+    lift = -support.offset if support is not None else (floor if grid.valid.any() else 0.0)
+
+    def to_cam(c: np.ndarray) -> np.ndarray:
+        # Height above the support -> a position: n . p + d = height with n = up.
+        return (np.column_stack([c[:, :2], c[:, 2] + lift]) @ basis if num
+                else np.zeros((0, 3)))
+
+    def centres() -> tuple[InstanceCentres, np.ndarray]:
+        """Per instance: centre of mass and extent (and the centres in plane coords)."""
         com_local = _extruded_com(local[on], heights.reshape(-1)[on], lab_flat[on], num,
                                   params.com_cell_m)
         if params.com_box_weight > 0:
             box = _footprint_box(local[on, :2], heights.reshape(-1)[on], lab_flat[on], num)
             com_local = (1 - params.com_box_weight) * com_local + params.com_box_weight * box
+        com_cam = to_cam(com_local)
+        com_base = transform_points(cloud.T_base_cam, com_cam) if num else com_cam
+        # Per instance, the span of its cells across up and its top: one sort by label.
+        spans = np.zeros((num, 3))
+        if num and np.any(on):
+            by_label = np.flatnonzero(on)[np.argsort(lab_flat[on], kind="stable")]
+            labels_sorted = lab_flat[by_label]
+            starts = np.flatnonzero(np.r_[True, labels_sorted[1:] != labels_sorted[:-1]])
+            present = labels_sorted[starts]
+            for axis in range(2):
+                values = np.ascontiguousarray(local[by_label, axis])
+                spans[present, axis] = (np.maximum.reduceat(values, starts)
+                                        - np.minimum.reduceat(values, starts))
+            spans[present, 2] = np.maximum.reduceat(heights.reshape(-1)[by_label], starts)
+        return InstanceCentres(com_cam.astype(np.float64),
+                               np.asarray(com_base, dtype=np.float64), spans), com_local
+
+    centre_parts: list[tuple[InstanceCentres, np.ndarray]] = []
+
+    def centres_once() -> tuple[InstanceCentres, np.ndarray]:
+        if not centre_parts:
+            centre_parts.append(centres())
+        return centre_parts[0]
+
+    def objects() -> SceneObjects:
+        """Per instance: centre of mass, extent, border, holes; the surfaces."""
+        known, com_local = centres_once()
         groups = _touch_groups(grid, grid_labels, num, params.cut_link_m)
         group_local = com_local
         if num and groups.max() + 1 < num:
@@ -1089,16 +1147,7 @@ def build_scene(cloud: Cloud, params: SceneParams | None = None) -> Scene:
                                       groups[lab_flat[on]], int(groups.max()) + 1,
                                       params.com_cell_m)
             group_local = group_com[groups]
-        lift = -support.offset if support is not None else (floor if grid.valid.any()
-                                                             else 0.0)
-
-        def to_cam(c: np.ndarray) -> np.ndarray:
-            # Height above the support -> a position: n . p + d = height with n = up.
-            return (np.column_stack([c[:, :2], c[:, 2] + lift]) @ basis if num
-                    else np.zeros((0, 3)))
-
-        com_cam, group_cam = to_cam(com_local), to_cam(group_local)
-        com_base = transform_points(cloud.T_base_cam, com_cam) if num else com_cam
+        group_cam = to_cam(group_local)
         # The border band: the ROI's extent margin can keep a cut thing's last cells off
         # the very edge of the image.
         band = max(1, int(math.ceil(params.border_band_fraction * max(h, w))))
@@ -1129,25 +1178,13 @@ def build_scene(cloud: Cloud, params: SceneParams | None = None) -> Scene:
                                     np.nan)
         rows_sorted = np.argsort(row_labels, kind="stable")
         bounds = np.searchsorted(row_labels[rows_sorted], np.arange(num + 1))
-        # Per instance, the span of its cells across up and its top: one sort by label.
-        spans = np.zeros((num, 3))
-        if num and np.any(on):
-            by_label = np.flatnonzero(on)[np.argsort(lab_flat[on], kind="stable")]
-            labels_sorted = lab_flat[by_label]
-            starts = np.flatnonzero(np.r_[True, labels_sorted[1:] != labels_sorted[:-1]])
-            present = labels_sorted[starts]
-            for axis in range(2):
-                values = np.ascontiguousarray(local[by_label, axis])
-                spans[present, axis] = (np.maximum.reduceat(values, starts)
-                                        - np.minimum.reduceat(values, starts))
-            spans[present, 2] = np.maximum.reduceat(heights.reshape(-1)[by_label], starts)
         instances = tuple(
             Instance(
                 id=k,
                 rows=rows_sorted[bounds[k]:bounds[k + 1]].astype(np.int64),
-                com_cam_m=com_cam[k].astype(np.float64),
-                com_base_m=np.asarray(com_base[k], dtype=np.float64),
-                extent_m=spans[k].copy(),
+                com_cam_m=known.com_cam_m[k].copy(),
+                com_base_m=known.com_base_m[k].copy(),
+                extent_m=known.extent_m[k].copy(),
                 cut_by_border=bool(cut[k]),
                 num_cells=int(cells[k]),
                 hole_fraction=float(holes[k] / max(cells[k], 1)),
@@ -1179,4 +1216,5 @@ def build_scene(cloud: Cloud, params: SceneParams | None = None) -> Scene:
         warnings=tuple(warnings),
         roi_min_height_m=floor_m,
         objects_builder=objects,
+        centres_builder=lambda: centres_once()[0],
     )

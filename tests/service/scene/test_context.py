@@ -110,3 +110,22 @@ def test_camera_frame_request_gets_the_base_frame_context(frame):
     assert same.mean() > 0.9
     np.testing.assert_allclose(context[same, 2], base[same, 2], atol=0.01)
     np.testing.assert_allclose(context[same, 3], base[same, 3], atol=0.01)
+
+
+def test_the_context_needs_only_the_centres_not_the_whole_per_instance_part(frame):
+    cloud, *_ = frame
+    scene = build_scene(cloud)
+    rows = np.arange(len(cloud))
+    context = object_context(cloud.points_cam_m, rows, scene, cloud.T_base_cam[:3, :3])
+    # The centres were built, the rest (instances' rows, borders, holes, surfaces) not
+    # yet: a policy can build it while its network runs.
+    assert "centres" in scene.__dict__ and "_objects" not in scene.__dict__
+    assert len(scene.centres.com_cam_m) == len(scene.instances) >= 2
+    for instance in scene.instances:
+        np.testing.assert_array_equal(scene.centres.com_cam_m[instance.id], instance.com_cam_m)
+        np.testing.assert_array_equal(scene.centres.com_base_m[instance.id],
+                                      instance.com_base_m)
+        np.testing.assert_array_equal(scene.centres.extent_m[instance.id], instance.extent_m)
+    completed = build_scene(cloud).complete()
+    np.testing.assert_array_equal(
+        object_context(cloud.points_cam_m, rows, completed, cloud.T_base_cam[:3, :3]), context)
