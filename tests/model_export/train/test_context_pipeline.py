@@ -215,3 +215,28 @@ def test_the_bundled_model_without_context_still_serves():
             bundle.session.run(np.zeros((bundle.manifest.num_points, 3), np.float32),
                                np.zeros((bundle.manifest.num_points, 3), np.float32),
                                np.zeros((bundle.manifest.num_points, 8), np.float32))
+
+
+def test_a_context_network_still_runs_beside_the_rest_of_the_scene(context_bundle):
+    policy = LearnedPolicy(load_bundle(context_bundle))
+    depth_m, T_base_cam = _frame()
+    cloud = preprocess(depth_m, INTRINSICS, T_base_cam, policy.preprocess_params)
+    scene = build_scene(cloud)
+    seen: list[tuple[bool, bool]] = []
+    run = policy.bundle.session.run
+
+    def spy(*args):
+        # When the network starts: the centres are there, the rest is not built yet.
+        seen.append(("centres" in scene.__dict__, "_objects" in scene.__dict__))
+        return run(*args)
+
+    policy.bundle.session.run = spy
+    try:
+        got = policy.candidates(cloud, scene=scene)
+    finally:
+        policy.bundle.session.run = run
+    assert seen == [(True, False)] and "_objects" in scene.__dict__
+    # The same candidates as with the scene completed before the network.
+    want = policy.candidates(cloud, scene=build_scene(cloud).complete())
+    np.testing.assert_array_equal(got.indices, want.indices)
+    np.testing.assert_array_equal(got.scores, want.scores)
