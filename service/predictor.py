@@ -31,7 +31,6 @@ from service.policies import Policy, RequestAwarePolicy
 from service.pose.grasp_pose import DEFAULT_STANDOFF_M, grasp_quaternions, pregrasp_position
 from service.pose.ranking import rank_grasps
 from service.scene import Scene, SceneParams, build_scene
-from service.scene.model import UNSEEN_HOLE_FRACTION
 from service.scoring.points import PointQuery, all_invalid, score_points
 from service.scoring.verify import (
     VerifiedCandidates,
@@ -63,12 +62,8 @@ LOW_CONFIDENCE_SCORE = 0.3
 INSTANCE_SPREAD_DECAY = 0.7
 
 
-# An answer whose best grasp lies on an object the scene model calls unseen
-# (``Instance.unseen``: ``UNSEEN_HOLE_FRACTION`` of its grid cells next to missing
-# depth) says the sensor read little of it: a shiny, dark or transparent surface leaves
-# fragments whose centre of mass and seal are estimates.
-
-#: Ranking weight of a candidate on such an object (its returned score stays its own):
+#: Ranking weight of a candidate on an object the sensor read little of
+#: (``Instance.unseen``; its returned score stays its own):
 #: with an object the sensor read well beside it scoring comparably, that one is tried
 #: first. On the tuning scenes: learned clutter top-1 83.3 -> 86.7 %, every other
 #: figure the same (0.5 gave the same as 0.8).
@@ -77,6 +72,9 @@ UNSEEN_OBJECT_WARNING = "the sensor read little of the best grasp's object"
 
 
 def unseen_object_warning(hole_fraction: float) -> str:
+    """An answer whose best grasp lies on an object the scene model calls unseen
+    (``Instance.unseen``) says the sensor read little of it: a shiny, dark or
+    transparent surface leaves fragments whose centre of mass and seal are estimates."""
     return (f"{UNSEEN_OBJECT_WARNING}: {hole_fraction:.0%} of it borders missing depth (a "
             "shiny, dark or transparent surface?), so its centre of mass and seal are "
             "estimates; consider re-imaging the scene")
@@ -308,12 +306,13 @@ class Predictor:
         normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
         positions = transform_points(cloud.T_base_cam, verified.positions_cam_m)
         approaches = -normals
-        # Each candidate's instance's share of cells next to missing depth (0 off every
-        # instance: the table's last entry, which instance -1 reads).
-        table = np.array([inst.hole_fraction
-                          for inst in (scene.instances if scene is not None else ())] + [0.0])
-        holes = table[np.where(verified.instance < len(table) - 1, verified.instance, -1)]
-        unseen = holes >= UNSEEN_HOLE_FRACTION
+        # Each candidate's instance's share of cells next to missing depth and whether
+        # the sensor read little of it (0 and no off every instance: the tables' last
+        # entries, which instance -1 reads).
+        instances = scene.instances if scene is not None else ()
+        which = np.where(verified.instance < len(instances), verified.instance, -1)
+        holes = np.array([inst.hole_fraction for inst in instances] + [0.0])[which]
+        unseen = np.array([inst.unseen for inst in instances] + [False])[which]
         # Without the request's min_separation no two grasps are closer than the cup's
         # radius: the second would seal on much the same surface as the first, so it is
         # no fallback for it (0 turns the thinning off).

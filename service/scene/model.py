@@ -40,7 +40,7 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from functools import cached_property
+from functools import cache, cached_property
 
 import numpy as np
 from scipy import ndimage
@@ -1106,8 +1106,10 @@ def build_scene(cloud: Cloud, params: SceneParams | None = None) -> Scene:
         return (np.column_stack([c[:, :2], c[:, 2] + lift]) @ basis if num
                 else np.zeros((0, 3)))
 
+    @cache
     def centres() -> tuple[InstanceCentres, np.ndarray]:
-        """Per instance: centre of mass and extent (and the centres in plane coords)."""
+        """Per instance: centre of mass and extent (and the centres in plane coords),
+        once for ``Scene.centres`` and the rest of the per-instance part."""
         com_local = _extruded_com(local[on], heights.reshape(-1)[on], lab_flat[on], num,
                                   params.com_cell_m)
         if params.com_box_weight > 0:
@@ -1130,16 +1132,9 @@ def build_scene(cloud: Cloud, params: SceneParams | None = None) -> Scene:
         return InstanceCentres(com_cam.astype(np.float64),
                                np.asarray(com_base, dtype=np.float64), spans), com_local
 
-    centre_parts: list[tuple[InstanceCentres, np.ndarray]] = []
-
-    def centres_once() -> tuple[InstanceCentres, np.ndarray]:
-        if not centre_parts:
-            centre_parts.append(centres())
-        return centre_parts[0]
-
     def objects() -> SceneObjects:
         """Per instance: centre of mass, extent, border, holes; the surfaces."""
-        known, com_local = centres_once()
+        known, com_local = centres()
         groups = _touch_groups(grid, grid_labels, num, params.cut_link_m)
         group_local = com_local
         if num and groups.max() + 1 < num:
@@ -1164,7 +1159,8 @@ def build_scene(cloud: Cloud, params: SceneParams | None = None) -> Scene:
         hole_next[:-1, :] |= inval[1:, :]
         hole_next[1:, :] |= inval[:-1, :]
         holes = np.bincount(lab_flat[on & hole_next.reshape(-1)], minlength=num)
-        unseen = holes / np.maximum(cells, 1) >= UNSEEN_HOLE_FRACTION
+        hole_fraction = holes / np.maximum(cells, 1)
+        unseen = hole_fraction >= UNSEEN_HOLE_FRACTION  # Instance.unseen, before them
         hole_cam = hole_top_cam = np.full((num, 3), np.nan)
         hole_group = np.full(num, -1, dtype=np.int64)
         if support is not None and np.any(unseen) and cloud.intrinsics is not None:
@@ -1187,7 +1183,7 @@ def build_scene(cloud: Cloud, params: SceneParams | None = None) -> Scene:
                 extent_m=known.extent_m[k].copy(),
                 cut_by_border=bool(cut[k]),
                 num_cells=int(cells[k]),
-                hole_fraction=float(holes[k] / max(cells[k], 1)),
+                hole_fraction=float(hole_fraction[k]),
                 group_com_cam_m=group_cam[k].astype(np.float64),
                 hole_com_cam_m=hole_cam[k].copy() if hole_group[k] >= 0 else None,
                 hole_top_cam_m=hole_top_cam[k].copy() if hole_group[k] >= 0 else None,
@@ -1216,5 +1212,5 @@ def build_scene(cloud: Cloud, params: SceneParams | None = None) -> Scene:
         warnings=tuple(warnings),
         roi_min_height_m=floor_m,
         objects_builder=objects,
-        centres_builder=lambda: centres_once()[0],
+        centres_builder=lambda: centres()[0],
     )

@@ -659,9 +659,8 @@ def unseen_centre_candidates(
     hitting the observed scene, a point outside the request's ``mask`` (H, W) bool (its
     pixel) or ``workspace`` (min, max) base-frame box (as the observed candidates, which
     come from the cloud those bound; ``exclude`` spheres are ranking's, for every
-    candidate); the candidate stands
-    for the group's largest instance, and the ``params.unseen_centre_max`` groups with
-    the largest such instances are considered."""
+    candidate). The candidate stands for the group's largest instance, and the
+    ``params.unseen_centre_max`` groups with the largest such instances are considered."""
     params = params or VerifyParams()
     if params.unseen_centre_score <= 0 or cloud.intrinsics is None:
         return VerifiedCandidates.empty()

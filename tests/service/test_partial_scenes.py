@@ -87,7 +87,9 @@ def test_a_well_read_object_is_tried_before_a_comparable_one_the_sensor_read_lit
     from types import SimpleNamespace
 
     from service.geometry.preprocess import Cloud
-    from service.predictor import UNSEEN_HOLE_FRACTION, UNSEEN_RANK_WEIGHT
+    from service.predictor import UNSEEN_RANK_WEIGHT
+    from service.scene import Instance
+    from service.scene.model import UNSEEN_HOLE_FRACTION
     from service.scoring.verify import VerifiedCandidates
 
     assert UNSEEN_RANK_WEIGHT < 1.0
@@ -104,8 +106,11 @@ def test_a_well_read_object_is_tried_before_a_comparable_one_the_sensor_read_lit
                   normals_base=np.tile(np.float32([0, 0, -1]), (2, 1)),
                   pixels_uv=np.zeros((2, 2), np.float32), T_base_cam=np.eye(4),
                   frame="camera")
-    scene = SimpleNamespace(instances=(SimpleNamespace(hole_fraction=UNSEEN_HOLE_FRACTION),
-                                       SimpleNamespace(hole_fraction=0.0)))
+    def instance(k: int, hole_fraction: float) -> Instance:
+        return Instance(k, np.zeros(0, np.int64), positions[k], positions[k], np.zeros(3),
+                        False, 100, hole_fraction)
+
+    scene = SimpleNamespace(instances=(instance(0, UNSEEN_HOLE_FRACTION), instance(1, 0.0)))
     grasps = predictor._postprocess(cloud, verified, PredictParams(top_k=2), [], 0.01,
                                     scene)
     assert [g.instance for g in grasps] == [1, 0]
