@@ -597,6 +597,9 @@ def render_model_card(manifest: Manifest, dataset_description: str) -> str:
         "- Transparent, very dark or specular objects give no depth and cannot be grasped "
         "where the camera sees nothing.",
         "- Scores are not calibrated probabilities beyond what the held-out metrics show.",
+        "- The scene model the service runs around the network fails in known ways (a "
+        "container whose floor the sensor does not read, depth registered into a larger "
+        "image): `docs/SCENE.md`, \"Where it is known to fail\".",
         "",
     ]
     return "\n".join(lines)
