@@ -31,7 +31,11 @@ known from the image structure, so no KD-tree over the cloud is needed:
    ``UNSEEN_HOLE_FRACTION`` of its cells next to missing depth: a shiny or dark
    surface) also gets the centre of the holes it borders and the other such fragments
    across them, each hole cell a column up to the fragments' top (``hole_com_cam_m``):
-   what is missing there is most likely the rest of the same object.
+   what is missing there is most likely the rest of the same object. Where the frame's
+   readings come in a lattice (a sensor whose depth is registered into a larger image
+   leaves every fourth or fifth pixel row and column unread), "missing" is what the
+   observed surface's hole filling leaves unread: a grid row in step with the lattice
+   reads nothing, though the object there was read.
 """
 
 from __future__ import annotations
@@ -157,6 +161,14 @@ class SceneParams:
     #: A pixel with no reading is filled with the mean of its window's readings where
     #: at least this many of them agree (``smoothed_depth``); None: holes stay holes.
     hole_fill_min_readings: int | None = 3
+    #: A frame whose readings come in a lattice (depth registered into a larger image:
+    #: every fourth or fifth pixel row and column unread between readings) leaves at
+    #: least this share of its pixels between two readings unread, along its rows or its
+    #: columns; a camera's own dropouts leave a few per cent at most (the real frames:
+    #: the shelf's 42 to 54 %, the others under 0.3 %; the evaluation's synthetic
+    #: sensors under 2 %). There, what the observed surface's hole filling closes counts
+    #: as read for an instance's outline and holes (``Instance.hole_fraction``).
+    lattice_unread_share: float = 0.15
     #: Components with fewer grid cells are noise, not objects.
     min_instance_cells: int = 20
     #: An instance must rise this much above the cells around it (a ring this many cells
@@ -181,7 +193,8 @@ class Instance:
     ``rows`` (K,) int64 rows of the cloud; ``com_cam_m`` / ``com_base_m`` (3,) float64
     estimated centre of mass; ``extent_m`` (3,) float64 width and depth on the support
     and height above it; ``cut_by_border``: the image border crops it; ``num_cells``
-    grid cells it covers; ``hole_fraction``: share of its outline next to missing depth;
+    grid cells it covers; ``hole_fraction``: share of its cells next to missing depth
+    (in a lattice frame, next to what the hole filling leaves unread);
     ``group_com_cam_m`` the centre of mass of it and the instances it touches.
     """
 
@@ -749,13 +762,13 @@ def _touch_groups(grid: _Grid, labels: np.ndarray, num: int, link_m: float) -> n
     return connected_components(graph, directed=False)[1].astype(np.int64)
 
 
-def _hole_coms(grid: _Grid, labels: np.ndarray, num: int, unseen: np.ndarray,
+def _hole_coms(unread: np.ndarray, labels: np.ndarray, num: int, unseen: np.ndarray,
                heights: np.ndarray, local: np.ndarray, rays: np.ndarray,
                support: Plane, basis: np.ndarray, border: np.ndarray,
                params: SceneParams) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Per instance (num,): the centre of mass (plane coords e1, e2, height; (num, 3))
-    of each ``unseen`` instance with the holes it borders (4-connected cells with no
-    reading, none touching ``border``) and the other unseen instances bordering them,
+    of each ``unseen`` instance with the holes it borders (4-connected ``unread`` (h, w)
+    cells, none touching ``border``) and the other unseen instances bordering them,
     the group's top height (num,) and its group (num,) int64; NaN and -1 for the others
     and where the group is wider than ``hole_group_max_extent_m``. A hole cell stands
     for a column up to the group's top, placed where its pixel's ray is at half that
@@ -765,7 +778,7 @@ def _hole_coms(grid: _Grid, labels: np.ndarray, num: int, unseen: np.ndarray,
     out = np.full((num, 3), np.nan)
     out_top = np.full(num, np.nan)
     out_group = np.full(num, -1, dtype=np.int64)
-    holes, count = ndimage.label(~grid.valid)
+    holes, count = ndimage.label(unread)
     if count == 0:
         return out, out_top, out_group
     # Holes touching the border open onto what the image does not show.
@@ -833,6 +846,26 @@ def _hole_coms(grid: _Grid, labels: np.ndarray, num: int, unseen: np.ndarray,
     out_top[members[keep]] = top[where[keep]]
     out_group[members[keep]] = where[keep]
     return out, out_top, out_group
+
+
+#: Every this many pixel lines are sampled for ``_reads_in_a_lattice``.
+LATTICE_SAMPLE_LINES = 8
+
+
+def _reads_in_a_lattice(cloud: Cloud, min_share: float) -> bool:
+    """Whether the frame's readings come in a lattice: at least ``min_share`` of the
+    pixels with a reading on both sides (above and below, or left and right) have
+    none themselves (every ``LATTICE_SAMPLE_LINES``-th column, or row, sampled)."""
+    assert cloud.depth_m is not None
+    depth = np.asarray(cloud.depth_m)
+    valid = (np.asarray(cloud.valid_mask) if cloud.valid_mask is not None
+             else np.isfinite(depth) & (depth > 0))
+    for lines in (valid[:, ::LATTICE_SAMPLE_LINES], valid[::LATTICE_SAMPLE_LINES].T):
+        between = lines[:-2] & lines[2:]
+        count = np.count_nonzero(between)
+        if count and np.count_nonzero(between & ~lines[1:-1]) >= min_share * count:
+            return True
+    return False
 
 
 def _footprint_box(
@@ -1152,8 +1185,13 @@ def build_scene(cloud: Cloud, params: SceneParams | None = None) -> Scene:
                                   < math.cos(math.radians(params.wall_min_tilt_deg)))
         cut = _cut_by_border(grid, above, steep, grid_labels, border, num, params)
         cells = np.bincount(lab_flat[on], minlength=num)
-        hole_next = np.zeros((h, w), dtype=bool)
+        observed = _observed_surface(cloud, grid_labels, grid.stride, params)
         inval = ~grid.valid
+        if _reads_in_a_lattice(cloud, params.lattice_unread_share):
+            # The lattice's unread lines are no holes in the objects: a grid row in step
+            # with them reads nothing, the observed surface's hole filling closes them.
+            inval = ~np.isfinite(observed[::grid.stride, ::grid.stride])
+        hole_next = np.zeros((h, w), dtype=bool)
         hole_next[:, :-1] |= inval[:, 1:]
         hole_next[:, 1:] |= inval[:, :-1]
         hole_next[:-1, :] |= inval[1:, :]
@@ -1165,7 +1203,7 @@ def build_scene(cloud: Cloud, params: SceneParams | None = None) -> Scene:
         hole_group = np.full(num, -1, dtype=np.int64)
         if support is not None and np.any(unseen) and cloud.intrinsics is not None:
             hole_local, hole_top, hole_group = _hole_coms(
-                grid, grid_labels, num, unseen, heights, local,
+                inval, grid_labels, num, unseen, heights, local,
                 strided_rays(cloud.intrinsics, grid.stride), support, basis, border, params)
             found = hole_group >= 0
             hole_cam = np.where(found[:, None], to_cam(np.nan_to_num(hole_local)), np.nan)
@@ -1196,8 +1234,7 @@ def build_scene(cloud: Cloud, params: SceneParams | None = None) -> Scene:
             obstacles=DepthSurface(cloud.depth_m, cloud.intrinsics, cloud.valid_mask,
                                    stride=grid.stride,
                                    window_samples=OBSTACLE_WINDOW_SAMPLES),
-            surface=DepthSurface(_observed_surface(cloud, grid_labels, grid.stride, params),
-                                 cloud.intrinsics, nan_invalid=True),
+            surface=DepthSurface(observed, cloud.intrinsics, nan_invalid=True),
         )
 
     return Scene(

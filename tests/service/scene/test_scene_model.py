@@ -10,7 +10,7 @@ from service.geometry.preprocess import preprocess
 from service.geometry.synthetic import Box, Cylinder, Scene, look_at, render_depth
 from service.policies.analytic import ANALYTIC_PREPROCESS
 from service.scene import build_scene
-from service.scene.model import WARN_UP_FROM_PLANE, _box_mean
+from service.scene.model import WARN_UP_FROM_PLANE, SceneParams, _box_mean, _reads_in_a_lattice
 
 INTR = CameraIntrinsics(fx=600.0, fy=600.0, cx=319.5, cy=239.5, width=640, height=480)
 T_BASE_CAM = look_at(np.array([0.05, -0.30, 0.70]), np.array([0.05, 0.02, 0.0]))
@@ -238,3 +238,44 @@ def test_an_unread_side_seen_obliquely_does_not_pull_the_centre_toward_the_camer
     for inst in fragments:
         centre = T[:3, :3] @ inst.hole_com_cam_m + T[:3, 3]
         np.testing.assert_allclose(centre, box.center_m, atol=0.015)
+
+
+def _striped(depth_m: np.ndarray) -> np.ndarray:
+    """``depth_m`` with every fourth or fifth pixel row unread (rows 0, 4, 9, 13, ...), as
+    a sensor whose depth is registered into a larger image leaves it."""
+    v = np.arange(depth_m.shape[0])
+    return np.where((v % 9 == 0) | (v % 9 == 4), np.nan, 1.0)[:, None] * depth_m
+
+
+def test_a_sensors_unread_pixel_rows_are_not_holes_in_the_objects():
+    # A grid row in step with the unread rows holds no reading, though the box was read
+    # well: the observed surface's hole filling closes the rows, so the box's outline is
+    # not next to missing depth and the box is not one the sensor read little of.
+    T = look_at(np.array([0.0, -0.001, 0.6]), np.zeros(3))
+    box = Box(center_m=(0.0, 0.0, 0.04), size_m=(0.16, 0.12, 0.08))
+    depth = _striped(render_depth(Scene(boxes=(box,)), INTR, T))
+    cloud = preprocess(depth, INTR, T, ANALYTIC_PREPROCESS)
+    scene = build_scene(cloud)
+    assert np.isnan(depth[::scene.grid_stride]).all(axis=1).sum() >= 20
+    assert len(scene.instances) == 1
+    (inst,) = scene.instances
+    assert inst.hole_fraction < 0.1 and not inst.unseen and inst.hole_com_cam_m is None
+    np.testing.assert_allclose(T[:3, :3] @ inst.com_cam_m + T[:3, 3], box.center_m,
+                               atol=0.01)
+    # Taken for a camera's own dropouts, the rows would count as holes: the two grid
+    # rows of nine that are unread border two of the seven that are read.
+    (as_dropouts,) = build_scene(cloud, SceneParams(lattice_unread_share=1.1)).instances
+    assert as_dropouts.hole_fraction > 0.25
+
+
+def test_dropouts_are_not_a_lattice():
+    # Scattered dropouts, as a camera's own noise leaves them, keep their holes.
+    rng = np.random.default_rng(0)
+    T = look_at(np.array([0.0, -0.001, 0.6]), np.zeros(3))
+    depth = render_depth(Scene(boxes=(Box(center_m=(0.0, 0.0, 0.04),
+                                          size_m=(0.16, 0.12, 0.08)),)), INTR, T)
+    depth[rng.random(depth.shape) < 0.02] = np.nan
+    cloud = preprocess(depth, INTR, T, ANALYTIC_PREPROCESS)
+    assert not _reads_in_a_lattice(cloud, SceneParams().lattice_unread_share)
+    assert _reads_in_a_lattice(preprocess(_striped(depth), INTR, T, ANALYTIC_PREPROCESS),
+                               SceneParams().lattice_unread_share)
