@@ -164,10 +164,11 @@ class SceneParams:
     #: A frame whose readings come in a lattice (depth registered into a larger image:
     #: every fourth or fifth pixel row and column unread between readings) leaves at
     #: least this share of its pixels between two readings unread, along its rows or its
-    #: columns; a camera's own dropouts leave a few per cent at most (the real frames:
-    #: the shelf's 42 to 54 %, the others under 0.3 %; the evaluation's synthetic
-    #: sensors under 2 %). There, what the observed surface's hole filling closes counts
-    #: as read for an instance's outline and holes (``Instance.hole_fraction``).
+    #: columns; a camera's own dropouts leave a few per cent (the real frames: the
+    #: shelf's 42 to 54 %, the others under 0.3 %; the evaluation's 420 scenes per sensor
+    #: model: 5.6 % at most with the second, 1.2 % with the training ones). There, what
+    #: the observed surface's hole filling closes counts as read for an instance's
+    #: outline and holes (``Instance.hole_fraction``).
     lattice_unread_share: float = 0.15
     #: Components with fewer grid cells are noise, not objects.
     min_instance_cells: int = 20
