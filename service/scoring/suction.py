@@ -66,14 +66,19 @@ class SuctionModelParams:
     spacing_gap_factor: float = 1.5
 
 
+#: A query radius in metres: one for every centre, or one per centre ((M,) float64).
+Radius = float | np.ndarray
+
+
 class Surface(Protocol):
     """What the seal and collision checks need of a surface."""
 
     def neighbourhoods(
-        self, centres_m: np.ndarray, radius_m: float
+        self, centres_m: np.ndarray, radius_m: Radius
     ) -> tuple[np.ndarray, np.ndarray]:
-        """All points within ``radius_m`` of each centre (M, 3), as flat pairs:
-        (owner (K,) int64 index of the centre, points (K, 3) float), same frame."""
+        """All points within ``radius_m`` (one radius, or one per centre (M,)) of each
+        centre (M, 3), as flat pairs: (owner (K,) int64 index of the centre, points
+        (K, 3) float), same frame."""
         ...
 
     def sample_spacing_m(self, centres_m: np.ndarray, radius_m: float) -> np.ndarray | None:
@@ -100,7 +105,7 @@ class SurfaceIndex:
         return int(self.points_m.shape[0])
 
     def neighbour_rows(
-        self, centres_m: np.ndarray, radius_m: float
+        self, centres_m: np.ndarray, radius_m: Radius
     ) -> tuple[np.ndarray, np.ndarray]:
         """Flat pairs (owner (K,) index of the centre, row (K,) index of the point)."""
         centres = np.asarray(centres_m, dtype=np.float64).reshape(-1, 3)
@@ -108,7 +113,8 @@ class SurfaceIndex:
             return np.zeros(0, np.int64), np.zeros(0, np.int64)
         workers = -1 if len(centres) >= PARALLEL_QUERY_MIN else 1
         lists = self.tree.query_ball_point(
-            centres, r=radius_m, workers=workers, return_sorted=False
+            centres, r=np.asarray(radius_m, dtype=np.float64), workers=workers,
+            return_sorted=False
         )
         counts = np.fromiter((len(x) for x in lists), dtype=np.int64, count=len(lists))
         if counts.sum() == 0:
@@ -118,7 +124,7 @@ class SurfaceIndex:
         return owner, rows
 
     def neighbourhoods(
-        self, centres_m: np.ndarray, radius_m: float
+        self, centres_m: np.ndarray, radius_m: Radius
     ) -> tuple[np.ndarray, np.ndarray]:
         owner, rows = self.neighbour_rows(centres_m, radius_m)
         return owner, self.points_m[rows]
@@ -137,6 +143,16 @@ MIN_DENSITY = 0.1
 #: Half-width (in samples) of the image window DepthSurface gathers per centre; wider
 #: windows are strided so the cost per candidate stays bounded.
 DEPTH_WINDOW_SAMPLES = 16
+
+
+def _squared_limit(radius_m: Radius, dtype: np.dtype) -> float | np.ndarray:
+    """``radius_m`` squared, to compare squared distances of ``dtype`` against: a single
+    radius as it is (squared in float64, compared in ``dtype``), one per centre (M,) as
+    an (M, 1) column squared the same way."""
+    if np.ndim(radius_m) == 0:
+        return float(radius_m) * float(radius_m)
+    r = np.asarray(radius_m, dtype=np.float64)
+    return (r * r).astype(dtype)[:, None]
 
 
 def _window_offsets(n: int) -> np.ndarray:
@@ -192,25 +208,27 @@ class DepthSurface:
         # The rays' x and y, each contiguous (z is 1): gathered per window pixel.
         self._rays_x, self._rays_y = ray_planes(intrinsics, stride)
 
-    def _half_windows(self, centres: np.ndarray, radius_m: float) -> np.ndarray:
+    def _half_windows(self, centres: np.ndarray, radius_m: Radius) -> np.ndarray:
         z = np.maximum(centres[:, 2] - radius_m, 1e-3)
         return np.ceil(radius_m * self._focal / z)
 
-    def _strides(self, centres: np.ndarray, radius_m: float) -> np.ndarray:
+    def _strides(self, centres: np.ndarray, radius_m: Radius) -> np.ndarray:
         half = self._half_windows(centres, radius_m)
         return np.maximum(1, np.ceil(half / self.window_samples)).astype(np.int64)
 
     def neighbourhoods(
-        self, centres_m: np.ndarray, radius_m: float
+        self, centres_m: np.ndarray, radius_m: Radius
     ) -> tuple[np.ndarray, np.ndarray]:
         owner, points, _ = self.gather(centres_m, radius_m)
         return owner, points
 
     def gather(
-        self, centres_m: np.ndarray, radius_m: float
+        self, centres_m: np.ndarray, radius_m: Radius
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``neighbourhoods`` with each point's squared distance to its centre:
-        (owner (K,) int64, points (K, 3) float32, squared distances (K,) float32)."""
+        (owner (K,) int64, points (K, 3) float32, squared distances (K,) float32). Each
+        centre's window and its stride follow its own radius, so what a centre gathers
+        does not depend on the other centres of the query."""
         centres = np.asarray(centres_m, dtype=np.float64).reshape(-1, 3)
         if len(centres) == 0:
             return np.zeros(0, np.int64), np.zeros((0, 3), np.float32), np.zeros(0, np.float32)
@@ -251,7 +269,7 @@ class DepthSurface:
         y = self._rays_y[flat] * z
         dist_sq = (x - c[:, 0:1]) ** 2 + (y - c[:, 1:2]) ** 2 + (z - c[:, 2:3]) ** 2
         with np.errstate(invalid="ignore"):
-            near = dist_sq <= radius_m * radius_m
+            near = dist_sq <= _squared_limit(radius_m, dist_sq.dtype)
         owner, _ = np.nonzero(near)
         points = np.stack([x[near], y[near], z[near]], axis=1)
         return owner, points, dist_sq[near]
@@ -340,14 +358,17 @@ def seal_spacing_radius(cup_radius_m: float, params: SuctionModelParams) -> floa
 
 
 def seal_query_radius_m(spacing: np.ndarray | None, cup_radius_m: float,
-                        params: SuctionModelParams) -> float:
+                        params: SuctionModelParams) -> Radius:
     """The radius ``seal_scores`` gathers a surface at, given the sample spacing it reads
-    at its contacts (``seal_spacing_radius``): the ring's widest band within the height
-    window."""
-    band = params.ring_band_m
-    if spacing is not None and len(spacing):
-        band = max(band, params.spacing_band_factor * float(np.max(spacing)))
-    return math.hypot(cup_radius_m + band, params.seal_height_window * cup_radius_m)
+    at its contacts (``seal_spacing_radius``): each contact's ring band within the height
+    window, one radius per contact (M,) where the surface reports a spacing (a contact
+    is gathered as widely as its own band needs, whatever the other contacts need)."""
+    height = params.seal_height_window * cup_radius_m
+    if spacing is None:
+        return math.hypot(cup_radius_m + params.ring_band_m, height)
+    band = np.maximum(params.ring_band_m,
+                      params.spacing_band_factor * np.asarray(spacing, dtype=np.float64))
+    return np.hypot(cup_radius_m + band, height)
 
 
 def pair_counts(owner: np.ndarray, num: int) -> np.ndarray | None:

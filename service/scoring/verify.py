@@ -47,6 +47,7 @@ from service.pose.ranking import excluded_mask
 from service.scene import Instance, Scene
 from service.scoring.suction import (
     DepthSurface,
+    Radius,
     SuctionModelParams,
     SuctionScores,
     Surface,
@@ -144,10 +145,11 @@ class VerifiedCandidates:
 
 class GatheredSurface:
     """One gather of a surface's neighbourhoods around fixed centres at the largest
-    radius any later query will use; later queries (same centres, smaller radii) are
-    filters of it. The footprint normals and the seal share one image gather."""
+    radius any later query will use (one radius, or one per centre); later queries
+    (same centres, radii no larger) are filters of it. The footprint normals and the
+    seal share one image gather."""
 
-    def __init__(self, surface: Surface, centres_m: np.ndarray, radius_m: float) -> None:
+    def __init__(self, surface: Surface, centres_m: np.ndarray, radius_m: Radius) -> None:
         self.surface = surface
         self.centres_m = np.asarray(centres_m, dtype=np.float64)
         self.radius_m = radius_m
@@ -160,13 +162,19 @@ class GatheredSurface:
             self._dist_sq = np.einsum("ij,ij->i", d, d)
 
     def neighbourhoods(
-        self, centres_m: np.ndarray, radius_m: float
+        self, centres_m: np.ndarray, radius_m: Radius
     ) -> tuple[np.ndarray, np.ndarray]:
-        if radius_m > self.radius_m + 1e-12 or not np.array_equal(centres_m, self.centres_m):
+        num = len(self.centres_m)
+        gathered = np.broadcast_to(np.asarray(self.radius_m, dtype=np.float64), (num,))
+        wanted = np.broadcast_to(np.asarray(radius_m, dtype=np.float64), (num,))
+        if np.any(wanted > gathered + 1e-12) or not np.array_equal(centres_m, self.centres_m):
             return self.surface.neighbourhoods(centres_m, radius_m)
-        if radius_m >= self.radius_m:
+        if np.all(wanted >= gathered):
             return self.owner, self.points
-        keep = self._dist_sq <= radius_m * radius_m
+        if np.ndim(radius_m) == 0:
+            keep = self._dist_sq <= float(radius_m) * float(radius_m)
+        else:
+            keep = self._dist_sq <= (wanted * wanted).astype(self._dist_sq.dtype)[self.owner]
         return self.owner[keep], self.points[keep]
 
     @classmethod
@@ -189,8 +197,9 @@ class GatheredSurface:
 
 def seal_query_radius(
     surface: Surface, contacts_m: np.ndarray, cup_radius_m: float, params: SuctionModelParams
-) -> float:
-    """The largest radius ``seal_scores`` will query ``surface`` with at these contacts."""
+) -> Radius:
+    """The radius (one, or one per contact) ``seal_scores`` will query ``surface`` with
+    at these contacts."""
     spacing = surface.sample_spacing_m(contacts_m, seal_spacing_radius(cup_radius_m, params))
     return seal_query_radius_m(spacing, cup_radius_m, params)
 

@@ -181,6 +181,26 @@ def test_batched_scores_equal_one_at_a_time_scores() -> None:
         assert one.seal[0] == pytest.approx(batch.seal[i])
 
 
+def test_a_depth_surfaces_seal_does_not_depend_on_the_other_contacts() -> None:
+    # A wall 0.6 m in front of the camera, read densely on the left and at every third
+    # pixel row and column on the right. The sparse contact's wider ring band must not
+    # widen (and so stride) the dense contacts' gathers: each contact scores as alone.
+    intr = CameraIntrinsics(fx=600.0, fy=600.0, cx=159.5, cy=119.5, width=320, height=240)
+    depth = np.full((240, 320), 0.6, dtype=np.float32)
+    v, u = np.mgrid[0:240, 0:320]
+    depth[(u >= 200) & ((u % 3 != 0) | (v % 3 != 0))] = np.nan
+    surface = DepthSurface(depth, intr)
+    pixels = np.array([[60.0, 120.0], [100.0, 80.0], [140.0, 160.0], [260.0, 120.0]])
+    contacts = np.c_[(pixels - [159.5, 119.5]) / 600.0 * 0.6, np.full(4, 0.6)]
+    approaches = np.tile([0.0, 0.0, 1.0], (4, 1))
+    params = SuctionModelParams()
+    batch = seal_scores(surface, contacts, approaches, CUP_R, params)
+    alone = [seal_scores(surface, contacts[i:i + 1], approaches[i:i + 1], CUP_R, params)[0]
+             for i in range(4)]
+    np.testing.assert_array_equal(batch, alone)
+    assert np.all(batch[:3] > 0.99)
+
+
 def test_suction_frames_are_right_handed_with_z_against_the_approach() -> None:
     rng = np.random.default_rng(1)
     a = rng.normal(size=(50, 3))
