@@ -151,3 +151,21 @@ def test_score_serves_the_bundled_single_point_scorer(h, frame) -> None:
     assert body["scorer"]["name"] == "suction-single-point"
     assert 0.0 <= body["scores"][0]["score"] <= 1.0
     assert body["scores"][1]["score"] is None
+
+
+def test_a_points_score_does_not_depend_on_the_other_points_asked_with_it() -> None:
+    # A wall 0.6 m away, read densely on the left and at every third pixel row and column
+    # on the right: a point on the sparse part asked beside one on the dense part must
+    # not change the dense point's seal (its readings gathered as widely as its own ring
+    # needs, not as the sparse point's).
+    intr = CameraIntrinsics(fx=600.0, fy=600.0, cx=319.5, cy=239.5, width=640, height=480)
+    depth_m = np.full((480, 640), 0.6, dtype=np.float32)
+    v, u = np.mgrid[0:480, 0:640]
+    depth_m[(u >= 400) & ((u % 3 != 0) | (v % 3 != 0))] = np.nan
+    predictor = Predictor({"analytic": AnalyticPolicy()}, "analytic")
+    dense = PointQuery(pixel_uv=np.array([200.0, 240.0]))
+    sparse = PointQuery(pixel_uv=np.array([540.0, 240.0]))
+    alone = predictor.score(depth_m, intr, np.eye(4), PredictParams(), [dense]).points
+    both = predictor.score(depth_m, intr, np.eye(4), PredictParams(), [dense, sparse]).points
+    assert both.valid.all()
+    assert alone.seal[0] == both.seal[0] and alone.seal[0] > 0.99
