@@ -164,10 +164,12 @@ class GatheredSurface:
     def neighbourhoods(
         self, centres_m: np.ndarray, radius_m: Radius
     ) -> tuple[np.ndarray, np.ndarray]:
+        if not np.array_equal(centres_m, self.centres_m):
+            return self.surface.neighbourhoods(centres_m, radius_m)
         num = len(self.centres_m)
         gathered = np.broadcast_to(np.asarray(self.radius_m, dtype=np.float64), (num,))
         wanted = np.broadcast_to(np.asarray(radius_m, dtype=np.float64), (num,))
-        if np.any(wanted > gathered + 1e-12) or not np.array_equal(centres_m, self.centres_m):
+        if np.any(wanted > gathered + 1e-12):
             return self.surface.neighbourhoods(centres_m, radius_m)
         if np.all(wanted >= gathered):
             return self.owner, self.points
