@@ -52,7 +52,7 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import ConvexHull, QhullError
 
-from service.geometry.camera import strided_rays
+from service.geometry.camera import strided_rays, valid_depth_mask
 from service.geometry.plane import Plane, fit_plane_lstsq
 from service.geometry.preprocess import Cloud
 from service.geometry.transform import transform_points
@@ -858,9 +858,8 @@ def _reads_in_a_lattice(cloud: Cloud, min_share: float) -> bool:
     pixels with a reading on both sides (above and below, or left and right) have
     none themselves (every ``LATTICE_SAMPLE_LINES``-th column, or row, sampled)."""
     assert cloud.depth_m is not None
-    depth = np.asarray(cloud.depth_m)
     valid = (np.asarray(cloud.valid_mask) if cloud.valid_mask is not None
-             else np.isfinite(depth) & (depth > 0))
+             else valid_depth_mask(np.asarray(cloud.depth_m)))
     for lines in (valid[:, ::LATTICE_SAMPLE_LINES], valid[::LATTICE_SAMPLE_LINES].T):
         between = lines[:-2] & lines[2:]
         count = np.count_nonzero(between)

@@ -145,14 +145,15 @@ MIN_DENSITY = 0.1
 DEPTH_WINDOW_SAMPLES = 16
 
 
-def _squared_limit(radius_m: Radius, dtype: np.dtype) -> float | np.ndarray:
+def squared_radius(radius_m: Radius, dtype: np.dtype) -> float | np.ndarray:
     """``radius_m`` squared, to compare squared distances of ``dtype`` against: a single
-    radius as it is (squared in float64, compared in ``dtype``), one per centre (M,) as
-    an (M, 1) column squared the same way."""
+    radius squared in float64 (numpy compares it in ``dtype``), one per centre (M,)
+    squared the same way and cast to ``dtype``, so a centre's limit is the same whether
+    it was asked alone or with others."""
     if np.ndim(radius_m) == 0:
         return float(radius_m) * float(radius_m)
     r = np.asarray(radius_m, dtype=np.float64)
-    return (r * r).astype(dtype)[:, None]
+    return (r * r).astype(dtype)
 
 
 def _window_offsets(n: int) -> np.ndarray:
@@ -269,7 +270,8 @@ class DepthSurface:
         y = self._rays_y[flat] * z
         dist_sq = (x - c[:, 0:1]) ** 2 + (y - c[:, 1:2]) ** 2 + (z - c[:, 2:3]) ** 2
         with np.errstate(invalid="ignore"):
-            near = dist_sq <= _squared_limit(radius_m, dist_sq.dtype)
+            limit = squared_radius(radius_m, dist_sq.dtype)
+            near = dist_sq <= (limit[:, None] if isinstance(limit, np.ndarray) else limit)
         owner, _ = np.nonzero(near)
         points = np.stack([x[near], y[near], z[near]], axis=1)
         return owner, points, dist_sq[near]

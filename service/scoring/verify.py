@@ -56,6 +56,7 @@ from service.scoring.suction import (
     seal_query_radius_m,
     seal_scores,
     seal_spacing_radius,
+    squared_radius,
     suction_frames,
     wrench_scores,
 )
@@ -173,10 +174,8 @@ class GatheredSurface:
             return self.surface.neighbourhoods(centres_m, radius_m)
         if np.all(wanted >= gathered):
             return self.owner, self.points
-        if np.ndim(radius_m) == 0:
-            keep = self._dist_sq <= float(radius_m) * float(radius_m)
-        else:
-            keep = self._dist_sq <= (wanted * wanted).astype(self._dist_sq.dtype)[self.owner]
+        limit = squared_radius(radius_m, self._dist_sq.dtype)
+        keep = self._dist_sq <= (limit[self.owner] if isinstance(limit, np.ndarray) else limit)
         return self.owner[keep], self.points[keep]
 
     @classmethod
