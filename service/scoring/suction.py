@@ -87,6 +87,13 @@ class Surface(Protocol):
         model as stated."""
         ...
 
+    def view_stretch(self, centres_m: np.ndarray, radius_m: float) -> np.ndarray:
+        """(M,) how much farther apart than ``sample_spacing_m`` says the samples lie
+        down the surface's slope at each centre, from 1 to ``MAX_VIEW_STRETCH``: a depth
+        image samples a surface seen at view angle a 1 / cos(a) sparser down its slope
+        than across it. Asked only where ``sample_spacing_m`` gives a spacing."""
+        ...
+
 
 #: Ball queries over fewer centres than this run on one thread: starting worker
 #: threads costs more than it saves for a few hundred queries.
@@ -134,6 +141,10 @@ class SurfaceIndex:
             return None
         return np.full(len(centres_m), self._spacing_m)
 
+    def view_stretch(self, centres_m: np.ndarray, radius_m: float) -> np.ndarray:
+        # A point set is taken as sampled evenly: its spacing holds in every direction.
+        return np.ones(len(centres_m))
+
 
 #: Half-width in pixels of the window whose share of readings sets the sample spacing
 #: of ``DepthSurface`` (a sparse sensor's pattern, not a single hole), and the least
@@ -143,6 +154,13 @@ MIN_DENSITY = 0.1
 #: Half-width (in samples) of the image window DepthSurface gathers per centre; wider
 #: windows are strided so the cost per candidate stays bounded.
 DEPTH_WINDOW_SAMPLES = 16
+#: A surface seen obliquely is sampled sparser down its slope, by 1 / cos(view angle);
+#: counted up to this factor (a view angle of 60 degrees). Steeper readings are taken as
+#: they are: an edge's, or a wall's seen edge-on, not a face a cup is put on.
+MAX_VIEW_STRETCH = 2.0
+#: The readings a view angle is taken from lie on one plane with the centre when none is
+#: further from it than this share of their distance to the centre.
+VIEW_PLANARITY = 0.2
 
 
 def squared_radius(radius_m: Radius, dtype: np.dtype) -> float | np.ndarray:
@@ -285,6 +303,42 @@ class DepthSurface:
         spacing = centres[:, 2] / self._focal * self._strides(centres, radius_m)
         return spacing / np.sqrt(self.reading_density(centres))
 
+    def view_stretch(self, centres_m: np.ndarray, radius_m: float) -> np.ndarray:
+        # 1 / cos of the angle between each centre's viewing ray and the surface's normal
+        # there, from the readings half a ``radius_m`` window to either side along the
+        # image's rows and columns; 1 where one of them is missing, where they and the
+        # centre do not lie on one plane (an edge or a step, not a slope) or where the
+        # angle passes 60 degrees (``MAX_VIEW_STRETCH``).
+        centres = np.asarray(centres_m, dtype=np.float64).reshape(-1, 3)
+        if len(centres) == 0:
+            return np.ones(0)
+        uv = np.rint(project(centres, self.intrinsics) / self.stride)
+        ok = np.all(np.isfinite(uv), axis=1)
+        uv = np.where(ok[:, None], uv, 0).astype(np.int64)
+        height, width = self.depth_m.shape
+        reach = np.maximum(1, np.floor(self._half_windows(centres, radius_m) / 2)
+                           ).astype(np.int64)
+        ends = []
+        for du, dv in ((1, 0), (-1, 0), (0, 1), (0, -1)):
+            col = np.clip(uv[:, 0] + du * reach, 0, width - 1)
+            row = np.clip(uv[:, 1] + dv * reach, 0, height - 1)
+            flat = row * width + col
+            z = self._depth_flat[flat].astype(np.float64)
+            ends.append(np.stack([self._rays_x[flat] * z, self._rays_y[flat] * z, z], axis=1))
+        normal = np.cross(ends[0] - ends[1], ends[2] - ends[3])
+        length = np.linalg.norm(normal, axis=1)
+        ray = centres / np.maximum(np.linalg.norm(centres, axis=1, keepdims=True), 1e-12)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            unit = normal / length[:, None]
+            cos = np.abs(np.einsum("ij,ij->i", unit, ray))
+            off_plane = np.max([np.abs(np.einsum("ij,ij->i", unit, e - centres)) for e in ends],
+                               axis=0)
+            reach_m = np.mean([np.linalg.norm(e - centres, axis=1) for e in ends], axis=0)
+            planar = off_plane <= VIEW_PLANARITY * reach_m
+            known = (ok & (length > 0) & planar & np.isfinite(cos)
+                     & (cos >= 1.0 / MAX_VIEW_STRETCH))
+        return np.where(known, 1.0 / np.where(known, cos, 1.0), 1.0)
+
     def reading_density(self, centres_m: np.ndarray) -> np.ndarray:
         """(M,) share of the pixels holding a reading in the (2n+1)^2 window around
         each centre's pixel (n = ``DENSITY_WINDOW_PX``), at least ``MIN_DENSITY``."""
@@ -359,17 +413,27 @@ def seal_spacing_radius(cup_radius_m: float, params: SuctionModelParams) -> floa
     return math.hypot(cup_radius_m + params.ring_band_m, params.seal_height_window * cup_radius_m)
 
 
+def ring_band_m(spacing: np.ndarray, stretch: float | np.ndarray, params: SuctionModelParams
+                ) -> np.ndarray:
+    """(M,) half-width of the seal's ring band where the surface reports a sample
+    ``spacing`` (M,) and its ``view_stretch`` (M,): wide enough that samples lying
+    ``spacing * stretch`` apart down an oblique surface's slope fall in it all round."""
+    return np.maximum(params.ring_band_m, params.spacing_band_factor
+                      * np.asarray(spacing, dtype=np.float64) * np.asarray(stretch))
+
+
 def seal_query_radius_m(spacing: np.ndarray | None, cup_radius_m: float,
-                        params: SuctionModelParams) -> Radius:
+                        params: SuctionModelParams, stretch: np.ndarray | None = None
+                        ) -> Radius:
     """The radius ``seal_scores`` gathers a surface at, given the sample spacing it reads
-    at its contacts (``seal_spacing_radius``): each contact's ring band within the height
-    window, one radius per contact (M,) where the surface reports a spacing (a contact
-    is gathered as widely as its own band needs, whatever the other contacts need)."""
+    at its contacts (``seal_spacing_radius``) and their ``view_stretch`` (None: 1): each
+    contact's ring band within the height window, one radius per contact (M,) where the
+    surface reports a spacing (a contact is gathered as widely as its own band needs,
+    whatever the other contacts need)."""
     height = params.seal_height_window * cup_radius_m
     if spacing is None:
         return math.hypot(cup_radius_m + params.ring_band_m, height)
-    band = np.maximum(params.ring_band_m,
-                      params.spacing_band_factor * np.asarray(spacing, dtype=np.float64))
+    band = ring_band_m(spacing, 1.0 if stretch is None else stretch, params)
     return np.hypot(cup_radius_m + band, height)
 
 
@@ -412,19 +476,45 @@ def seal_scores(
     if num == 0:
         return np.zeros(0)
     frames = suction_frames(approaches) if frames is None else frames
+    spacing_radius = seal_spacing_radius(cup_radius_m, params)
+    spacing = surface.sample_spacing_m(contacts, spacing_radius)
+    seal, gaps = _ring_seal(surface, contacts, frames, cup_radius_m, params, spacing)
+    if spacing is not None and np.any(gaps):
+        # A ring with gaps on a surface seen obliquely: its readings lie farther apart
+        # down the slope than across it, where the spacing is measured. It is read
+        # again with a band as wide as that needs; the gaps bridged stay those of the
+        # spacing (an edge's gap is not bridged for being seen obliquely).
+        redo = np.flatnonzero(gaps)
+        stretch = surface.view_stretch(contacts[redo], spacing_radius)
+        wider = stretch > 1.0 + 1e-6
+        redo, stretch = redo[wider], stretch[wider]
+        if len(redo):
+            seal[redo] = _ring_seal(surface, contacts[redo], frames[redo], cup_radius_m,
+                                    params, np.asarray(spacing)[redo], stretch)[0]
+    return seal
+
+
+def _ring_seal(
+    surface: Surface, contacts: np.ndarray, frames: np.ndarray, cup_radius_m: float,
+    params: SuctionModelParams, spacing: np.ndarray | None,
+    stretch: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """(seal (M,), gaps (M,) bool: the ring had gaps too long to bridge, and nothing
+    intruded) of ``seal_scores`` with the ring band of ``spacing`` (None: the surface
+    is dense) widened by ``stretch`` (None: 1)."""
+    num = len(contacts)
     r = float(cup_radius_m)
     bins = params.num_bins
     height_window = params.seal_height_window * r
-    spacing = surface.sample_spacing_m(contacts, seal_spacing_radius(r, params))
     bin_arc = 2 * math.pi * r / bins
     if spacing is None:
         band = np.full(num, params.ring_band_m)
         max_gap = np.zeros(num, dtype=np.int64)
     else:
         spacing = np.asarray(spacing, dtype=np.float64)
-        band = np.maximum(params.ring_band_m, params.spacing_band_factor * spacing)
+        band = ring_band_m(spacing, 1.0 if stretch is None else stretch, params)
         max_gap = np.floor(params.spacing_gap_factor * spacing / bin_arc).astype(np.int64)
-    query_radius = seal_query_radius_m(spacing, r, params)
+    query_radius = seal_query_radius_m(spacing, r, params, stretch)
     owner, points = surface.neighbourhoods(contacts, query_radius)
     counts = pair_counts(owner, num)
     d = np.asarray(points, dtype=np.float64) - per_pair(contacts, owner, counts)
@@ -455,7 +545,7 @@ def seal_scores(
     deform = chord / np.sqrt(chord * chord + np.max(dh * dh, axis=1))
     fit = np.exp(-params.fit_coefficient * np.var(heights, axis=1))
     seal = fit * deform
-    return np.where(ring_ok & ~intruded, seal, 0.0)
+    return np.where(ring_ok & ~intruded, seal, 0.0), ~ring_ok & ~intruded
 
 
 def wrench_scores(

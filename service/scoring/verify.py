@@ -195,6 +195,9 @@ class GatheredSurface:
             return self._spacings[radius_m]
         return self.surface.sample_spacing_m(centres_m, radius_m)
 
+    def view_stretch(self, centres_m: np.ndarray, radius_m: float) -> np.ndarray:
+        return self.surface.view_stretch(centres_m, radius_m)
+
 
 def seal_query_radius(
     surface: Surface, contacts_m: np.ndarray, cup_radius_m: float, params: SuctionModelParams

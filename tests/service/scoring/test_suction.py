@@ -251,3 +251,48 @@ def test_per_pair_is_the_fancy_index_in_any_owner_order():
     assert pair_counts(shuffled, 7) is None and pair_counts(ascending[:0], 7) is None
     with pytest.raises(IndexError):
         per_pair(values, np.array([0, 3, 9]))
+
+
+def _plane_depth(intr: CameraIntrinsics, normal: np.ndarray, point: np.ndarray) -> np.ndarray:
+    """Depth image of the plane through ``point`` with unit ``normal`` (camera frame)."""
+    v, u = np.mgrid[0:intr.height, 0:intr.width]
+    rays = np.stack([(u - intr.cx) / intr.fx, (v - intr.cy) / intr.fy, np.ones(u.shape)],
+                    axis=-1)
+    return ((normal @ point) / (rays @ normal)).astype(np.float32)
+
+
+@pytest.mark.parametrize("view_deg", [0.0, 40.0, 55.0])
+def test_a_flat_surface_seen_obliquely_seals_on_a_depth_image(view_deg: float) -> None:
+    # A plane 0.45 m in front of the camera, its normal view_deg from the viewing ray.
+    # Near enough that the seal's window is strided (every other pixel), and seen
+    # obliquely, its readings lie 1 / cos(view) further apart down its slope than across
+    # it: the ring band must widen with that, or whole arcs of the ring read no sample
+    # (at 55 degrees the seal was 0 on a perfect plane).
+    intr = CameraIntrinsics(fx=615.0, fy=615.0, cx=319.5, cy=239.5, width=640, height=480)
+    th = math.radians(view_deg)
+    normal = np.array([0.0, math.sin(th), -math.cos(th)])  # toward the camera
+    centre = np.array([0.0, 0.0, 0.45])
+    surface = DepthSurface(_plane_depth(intr, normal, centre), intr)
+    assert surface.sample_spacing_m(centre[None], 0.0145)[0] > 1.3e-3  # strided
+    seal = seal_scores(surface, centre[None], -normal[None], CUP_R, SuctionModelParams())
+    assert seal[0] > 0.9
+
+
+def test_view_stretch_is_one_over_the_view_cosine_on_a_slope_and_one_elsewhere() -> None:
+    intr = CameraIntrinsics(fx=600.0, fy=600.0, cx=159.5, cy=119.5, width=320, height=240)
+    centre = np.array([[0.0, 0.0, 0.5]])
+    for deg, expected in ((0.0, 1.0), (45.0, 1 / math.cos(math.radians(45))),
+                          (58.0, 1 / math.cos(math.radians(58))), (70.0, 1.0)):
+        th = math.radians(deg)
+        surface = DepthSurface(_plane_depth(intr, np.array([0.0, math.sin(th), -math.cos(th)]),
+                                            centre[0]), intr)
+        assert surface.view_stretch(centre, 0.015)[0] == pytest.approx(expected, rel=0.02), deg
+    # A step (an edge), not a slope: the readings around do not lie on one plane.
+    step = np.full((240, 320), 0.5, dtype=np.float32)
+    step[:, 162:] = 0.45
+    assert DepthSurface(step, intr).view_stretch(centre, 0.015)[0] == 1.0
+    # A missing reading among them: nothing to measure.
+    hole = np.full((240, 320), 0.5, dtype=np.float32)
+    hole[110:114, :] = np.nan
+    assert DepthSurface(hole, intr).view_stretch(centre, 0.015)[0] == 1.0
+    assert SurfaceIndex(flat_face(), spacing_m=0.001).view_stretch(centre, 0.015)[0] == 1.0
