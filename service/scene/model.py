@@ -21,7 +21,9 @@ known from the image structure, so no KD-tree over the cloud is needed:
 4. Region of interest: points between ``min_height_m`` and ``max_height_m`` above the
    support, whose foot on the support lies inside the support's observed extent (the
    convex hull of its inliers, shrunk by ``extent_margin_m``): walls, background, a tote
-   rim and things hanging over the scene are not candidates.
+   rim and things hanging over the scene are not candidates. With no support in view but
+   up known from extrinsics, a container's walls (steep planes with almost nothing
+   behind them) and what lies behind them are left out instead.
 5. Instances: 4-connected components of the ROI grid, linked where two neighbours are
    close in 3-D and their normals do not meet at a concave crease (two objects touching,
    an object against a wall) -- convex edges, such as a box's, keep one object whole.
@@ -42,7 +44,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from functools import cache, cached_property
 
@@ -143,6 +145,13 @@ class SceneParams:
     wall_spanning_max_behind_fraction: float = 0.10
     max_walls: int = 4
     wall_ransac_iterations: int = 128
+    #: With no support in view but up known from extrinsics (a shelf bin whose floor the
+    #: sensor does not read), a container's walls are the steep planes with the scene in
+    #: front of them: at most ``floorless_wall_max_behind_fraction`` of the valid cells
+    #: behind (the next bin, seen past a divider) and at least
+    #: ``floorless_wall_min_front_fraction`` in front.
+    floorless_wall_max_behind_fraction: float = 0.15
+    floorless_wall_min_front_fraction: float = 0.25
     #: Neighbours whose normals are unknown (next to a hole or an edge) are linked only
     #: when closer than this many grid spacings.
     link_spacings_unknown: float = 1.5
@@ -533,22 +542,20 @@ class _Extent:
         return inside
 
 
-def _walls(
-    points: np.ndarray, heights: np.ndarray, up: np.ndarray, num_valid: int,
-    support_points: np.ndarray, params: SceneParams, rng: np.random.Generator,
-) -> list[tuple[np.ndarray, float]]:
-    """Bin walls among ROI points (M, 3) with their heights (M,): up to ``max_walls``
-    (unit normal toward the camera, offset) pairs (see ``SceneParams``). A wall has the
-    support (``support_points``, its inliers) in front of it: a box's side face, with
-    table behind it too, is not one; a plane spanning most of the support's extent may
-    have a little of it behind (``wall_spanning_fraction``)."""
-    walls: list[tuple[np.ndarray, float]] = []
+def _steep_planes(
+    points: np.ndarray, up: np.ndarray, num_valid: int, params: SceneParams,
+    rng: np.random.Generator,
+) -> Iterator[tuple[np.ndarray, float, np.ndarray]]:
+    """Steep planes (more than ``wall_min_tilt_deg`` from ``up``) among points (M, 3),
+    largest first: up to ``max_walls`` (unit normal toward the camera, offset, (M,) bool
+    inliers), each holding at least ``wall_min_fraction`` of the ``num_valid`` cells.
+    A plane's inliers are not tried again, whether the caller takes it or not."""
     active = np.ones(len(points), dtype=bool)
     max_cos = math.cos(math.radians(params.wall_min_tilt_deg))
     for _ in range(params.max_walls):
         pool = np.flatnonzero(active)
         if len(pool) < max(3, params.wall_min_fraction * num_valid):
-            break
+            return
         sub = pool if len(pool) <= params.ransac_subsample else rng.choice(
             pool, params.ransac_subsample, replace=False)
         tri = points[sub[rng.integers(0, len(sub), size=(params.wall_ransac_iterations, 3))]]
@@ -559,30 +566,64 @@ def _walls(
         d = -np.einsum("ij,ij->i", n, tri[ok, 0])
         steep = np.abs(n @ up) <= max_cos
         if not np.any(steep):
-            break
+            return
         n, d = n[steep], d[steep]
         counts = (np.abs(points[sub] @ n.T + d) <= params.wall_distance_m).sum(axis=0)
         best = int(np.argmax(counts))
         inl = active & (np.abs(points @ n[best] + d[best]) <= params.wall_distance_m)
         if inl.sum() < params.wall_min_fraction * num_valid:
-            break
+            return
         normal, offset = fit_plane_lstsq(points[inl])
         if offset < 0:
             normal, offset = -normal, -offset
         inl = active & (np.abs(points @ normal + offset) <= params.wall_distance_m)
+        active &= ~inl
+        if abs(float(normal @ up)) <= max_cos:
+            yield normal, float(offset), inl
+
+
+def _walls(
+    points: np.ndarray, heights: np.ndarray, up: np.ndarray, num_valid: int,
+    support_points: np.ndarray, params: SceneParams, rng: np.random.Generator,
+) -> list[tuple[np.ndarray, float]]:
+    """Bin walls among ROI points (M, 3) with their heights (M,): up to ``max_walls``
+    (unit normal toward the camera, offset) pairs (see ``SceneParams``). A wall has the
+    support (``support_points``, its inliers) in front of it: a box's side face, with
+    table behind it too, is not one; a plane spanning most of the support's extent may
+    have a little of it behind (``wall_spanning_fraction``)."""
+    walls: list[tuple[np.ndarray, float]] = []
+    for normal, offset, inl in _steep_planes(points, up, num_valid, params, rng):
         h = heights[inl]
-        basis = _plane_basis(up)
         direction = np.cross(up, normal)
         along = points[inl] @ direction
         if (len(h) and h.min() <= 2 * params.min_height_m + params.wall_distance_m
                 and np.ptp(h) >= params.wall_min_rise_m
                 and np.ptp(along) >= params.wall_min_span_m
-                and abs(float(normal @ basis[2])) <= max_cos
                 and _support_behind_allowed(support_points, normal, offset, np.ptp(along),
                                             direction, params)):
-            walls.append((normal, float(offset)))
-        # Either way these points are not tried again.
-        active &= ~inl
+            walls.append((normal, offset))
+    return walls
+
+
+def _floorless_walls(
+    points: np.ndarray, up: np.ndarray, params: SceneParams, rng: np.random.Generator,
+) -> list[tuple[np.ndarray, float]]:
+    """A container's walls where no support is in view (see ``SceneParams``): among the
+    valid grid points (M, 3), steep planes rising ``wall_min_rise_m`` over
+    ``wall_min_span_m`` with at most ``floorless_wall_max_behind_fraction`` of the
+    other points behind them and at least ``floorless_wall_min_front_fraction`` in
+    front (a lone face filling the view is an object, not a wall)."""
+    walls: list[tuple[np.ndarray, float]] = []
+    for normal, offset, inl in _steep_planes(points, up, len(points), params, rng):
+        on = points[inl]
+        dist = points[~inl] @ normal + offset
+        behind = float(np.count_nonzero(dist < -params.wall_distance_m)) / len(points)
+        front = float(np.count_nonzero(dist > params.wall_distance_m)) / len(points)
+        if (np.ptp(on @ up) >= params.wall_min_rise_m
+                and np.ptp(on @ np.cross(up, normal)) >= params.wall_min_span_m
+                and behind <= params.floorless_wall_max_behind_fraction
+                and front >= params.floorless_wall_min_front_fraction):
+            walls.append((normal, offset))
     return walls
 
 
@@ -1095,7 +1136,14 @@ def build_scene(cloud: Cloud, params: SceneParams | None = None) -> Scene:
         floor = np.nanmin(np.where(grid.valid, along, np.nan)) if grid.valid.any() else 0.0
         heights = along - floor
         roi = grid.valid.copy()
-        above = roi.copy()
+        if source == "extrinsics":
+            walls = _floorless_walls(grid_pts, up, params,
+                                     np.random.default_rng(params.ransac_seed))
+            for normal, offset in walls:
+                with np.errstate(invalid="ignore"):
+                    roi &= ~((flat_pts @ normal + offset).reshape(h, w)
+                             <= params.wall_distance_m)
+        above = grid.valid.copy()
         extent = None
     grid_labels = _components(grid, roi, params, focal)
     if support is not None:
@@ -1108,7 +1156,6 @@ def build_scene(cloud: Cloud, params: SceneParams | None = None) -> Scene:
     # is taken as the object. Rows here, refinement tries later (``Scene.above_floor``).
     floor_m = (params.min_height_m if support is not None
                and WARN_NOTHING_ON_SUPPORT not in warnings else None)
-    walls = walls if floor_m is not None else []
     if support is not None:
         row_height = (pts @ support.normal + support.offset).astype(np.float32)
         row_roi = row_height <= params.max_height_m
@@ -1117,11 +1164,11 @@ def build_scene(cloud: Cloud, params: SceneParams | None = None) -> Scene:
         if extent is not None:
             idx = np.flatnonzero(row_roi)
             row_roi[idx] = extent.contains(pts[idx] @ basis[:2].T)
-        for normal, offset in walls:
-            row_roi &= pts @ normal + offset > params.wall_distance_m
     else:
         row_height = np.full(len(pts), np.nan, dtype=np.float32)
         row_roi = np.ones(len(pts), dtype=bool)
+    for normal, offset in walls:
+        row_roi &= pts @ normal + offset > params.wall_distance_m
     probe = Scene(up, source, support, row_height, row_roi, np.zeros(0, np.int64),
                   grid_labels, grid.stride, ())
     # Instances only for the rows in the region of interest (the others are on none).

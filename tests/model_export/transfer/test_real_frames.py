@@ -94,13 +94,15 @@ def served():
 
 
 @pytest.mark.realdata
-@pytest.mark.parametrize("name", ["apc_shelf/3", "apc_shelf/9"])
+@pytest.mark.parametrize("name", ["apc_shelf/0", "apc_shelf/3", "apc_shelf/9"])
 @pytest.mark.parametrize("policy", ["learned", "analytic"])
 def test_a_shelf_bins_dividers_are_walls_not_objects(frames, served, name, policy):
     """The camera looks into a shelf bin whose next bin's floor, level with this one's,
     shows past the dividers' front edges: the dividers are walls, so every top-5 grasp
     lands on a masked object (once the learned top-1 on `apc_shelf/9` was on the left
-    divider, and `apc_shelf/3` had grasps on the structure above the leaning item)."""
+    divider, and `apc_shelf/3` had grasps on the structure above the leaning item). On
+    `apc_shelf/0` the sensor reads no floor at all: the walls are the steep planes with
+    the scene in front of them (a learned grasp was on the left divider)."""
     from model_export.transfer.serving import ask
 
     f = frames[name]

@@ -5,9 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from service.geometry.camera import CameraIntrinsics
+from service.geometry.camera import CameraIntrinsics, backproject
 from service.geometry.preprocess import preprocess
 from service.geometry.synthetic import Box, Cylinder, Scene, look_at, render_depth
+from service.geometry.transform import transform_points
 from service.policies.analytic import ANALYTIC_PREPROCESS
 from service.scene import build_scene
 from service.scene.model import WARN_UP_FROM_PLANE, SceneParams, _box_mean, _reads_in_a_lattice
@@ -279,3 +280,39 @@ def test_dropouts_are_not_a_lattice():
     assert not _reads_in_a_lattice(cloud, SceneParams().lattice_unread_share)
     assert _reads_in_a_lattice(preprocess(_striped(depth), INTR, T, ANALYTIC_PREPROCESS),
                                SceneParams().lattice_unread_share)
+
+
+def _shelf_bin(floor_read: bool):
+    """A shelf bin seen from the front and a little above (extrinsics known): back wall,
+    two dividers, a box and a can on the floor; with ``floor_read`` False the floor has
+    no reading (a shiny metal floor), so there is no support to stand things on."""
+    T = look_at(np.array([0.0, -0.55, 0.22]), np.array([0.0, 0.05, 0.06]))
+    walls = (Box(center_m=(0.0, 0.21, 0.15), size_m=(0.5, 0.02, 0.3)),
+             Box(center_m=(-0.17, 0.0, 0.15), size_m=(0.02, 0.44, 0.3)),
+             Box(center_m=(0.17, 0.0, 0.15), size_m=(0.02, 0.44, 0.3)))
+    box = Box(center_m=(0.05, 0.04, 0.06), size_m=(0.08, 0.06, 0.12))
+    can = Cylinder(center_xy_m=(-0.07, -0.02), radius_m=0.035, height_m=0.1)
+    depth = render_depth(Scene(boxes=(*walls, box), cylinders=(can,)), INTR, T)
+    if not floor_read:
+        points, pixels = backproject(depth, INTR)
+        floor = transform_points(T, points)[:, 2] < 0.004
+        depth[pixels[floor, 1].astype(int), pixels[floor, 0].astype(int)] = 0.0
+    return depth, T, box, can
+
+
+@pytest.mark.parametrize("floor_read", [True, False])
+def test_a_shelf_bins_walls_are_not_objects_whether_or_not_its_floor_is_read(floor_read):
+    depth, T, box, can = _shelf_bin(floor_read)
+    cloud = preprocess(depth, INTR, T, ANALYTIC_PREPROCESS)
+    scene = build_scene(cloud)
+    assert (scene.support is None) == (not floor_read)
+    base = cloud.points_base_m
+    on_wall = (base[:, 1] > 0.195) | (np.abs(base[:, 0]) > 0.155)
+    assert on_wall.sum() > 500
+    # No wall point is on an object, and each object is one instance near its centre
+    # (seen from the front, the box's is estimated at its visible face, 3 cm off).
+    assert np.mean(scene.instance_labels[on_wall] >= 0) < 0.01
+    centres = [inst.com_base_m for inst in scene.instances if inst.num_cells >= 40]
+    assert len(centres) == 2
+    for truth in (np.array(box.center_m[:2]), np.array(can.center_xy_m)):
+        assert min(np.linalg.norm(c[:2] - truth) for c in centres) < 0.04
