@@ -163,7 +163,8 @@ def test_full_limiter_answers_503_overloaded_with_retry_after(h) -> None:
 
 
 def test_inference_past_the_deadline_is_504_and_keeps_its_slot(h) -> None:
-    settings = Settings(max_inflight=1, max_queue=0, request_timeout_s=0.3)
+    # Long enough for the request to reach its slot on a busy machine before it passes.
+    settings = Settings(max_inflight=1, max_queue=0, request_timeout_s=1.0)
     gate = threading.Event()
     with h.probe_client(settings) as (client, stack):
         stack.each(gate=gate)
@@ -182,7 +183,9 @@ def test_inference_past_the_deadline_is_504_and_keeps_its_slot(h) -> None:
 
 
 def test_deadline_passing_in_the_queue_is_504(h) -> None:
-    settings = Settings(max_inflight=1, max_queue=2, request_timeout_s=0.3)
+    # The deadline must leave the first request time to reach its slot on a busy machine
+    # (decoding the request comes first); the second then waits it out in the queue.
+    settings = Settings(max_inflight=1, max_queue=2, request_timeout_s=1.5)
     gate = threading.Event()
     with h.probe_client(settings) as (client, stack):
         stack.each(gate=gate)
