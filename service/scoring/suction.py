@@ -303,6 +303,13 @@ class DepthSurface:
         spacing = centres[:, 2] / self._focal * self._strides(centres, radius_m)
         return spacing / np.sqrt(self.reading_density(centres))
 
+    def _centre_samples(self, centres: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(M, 2) int64 (column, row) of each centre (M, 3) in the strided image, (0, 0)
+        where it does not project; and (M,) bool where it does."""
+        uv = np.rint(project(centres, self.intrinsics) / self.stride)
+        ok = np.all(np.isfinite(uv), axis=1)
+        return np.where(ok[:, None], uv, 0).astype(np.int64), ok
+
     def view_stretch(self, centres_m: np.ndarray, radius_m: float) -> np.ndarray:
         # 1 / cos of the angle between each centre's viewing ray and the surface's normal
         # there, from the readings half a ``radius_m`` window to either side along the
@@ -312,9 +319,7 @@ class DepthSurface:
         centres = np.asarray(centres_m, dtype=np.float64).reshape(-1, 3)
         if len(centres) == 0:
             return np.ones(0)
-        uv = np.rint(project(centres, self.intrinsics) / self.stride)
-        ok = np.all(np.isfinite(uv), axis=1)
-        uv = np.where(ok[:, None], uv, 0).astype(np.int64)
+        uv, ok = self._centre_samples(centres)
         height, width = self.depth_m.shape
         reach = np.maximum(1, np.floor(self._half_windows(centres, radius_m) / 2)
                            ).astype(np.int64)
@@ -345,9 +350,7 @@ class DepthSurface:
         centres = np.asarray(centres_m, dtype=np.float64).reshape(-1, 3)
         if len(centres) == 0:
             return np.ones(0)
-        uv = np.rint(project(centres, self.intrinsics) / self.stride)
-        ok = np.all(np.isfinite(uv), axis=1)
-        uv = np.where(ok[:, None], uv, 0).astype(np.int64)
+        uv, ok = self._centre_samples(centres)
         n = max(1, DENSITY_WINDOW_PX // self.stride)
         steps = np.arange(-n, n + 1)
         height, width = self.depth_m.shape
