@@ -176,3 +176,7 @@ class LocalSurface:
     def sample_spacing_m(self, centres_m: np.ndarray, radius_m: float) -> None:
         # Two rays per ring bin: dense enough for the model as stated.
         return None
+
+    def view_stretch(self, centres_m: np.ndarray, radius_m: float) -> np.ndarray:
+        # Never asked (no spacing is reported); mesh samples have no viewpoint.
+        return np.ones(len(centres_m))
