@@ -323,22 +323,27 @@ class DepthSurface:
         height, width = self.depth_m.shape
         reach = np.maximum(1, np.floor(self._half_windows(centres, radius_m) / 2)
                            ).astype(np.int64)
-        ends = []
-        for du, dv in ((1, 0), (-1, 0), (0, 1), (0, -1)):
-            col = np.clip(uv[:, 0] + du * reach, 0, width - 1)
-            row = np.clip(uv[:, 1] + dv * reach, 0, height - 1)
-            flat = row * width + col
-            z = self._depth_flat[flat].astype(np.float64)
-            ends.append(np.stack([self._rays_x[flat] * z, self._rays_y[flat] * z, z], axis=1))
-        normal = np.cross(ends[0] - ends[1], ends[2] - ends[3])
-        length = np.linalg.norm(normal, axis=1)
-        ray = centres / np.maximum(np.linalg.norm(centres, axis=1, keepdims=True), 1e-12)
+        # The four readings (+u, -u, +v, -v) as (4, M) arrays of x, y and z.
+        du = np.array([[1], [-1], [0], [0]]) * reach
+        dv = np.array([[0], [0], [1], [-1]]) * reach
+        flat = (np.clip(uv[:, 1] + dv, 0, height - 1) * width
+                + np.clip(uv[:, 0] + du, 0, width - 1))
+        z = self._depth_flat[flat].astype(np.float64)
+        x = self._rays_x[flat] * z
+        y = self._rays_y[flat] * z
+        # normal = (end +u - end -u) x (end +v - end -v), per component.
+        ax, ay, az = x[0] - x[1], y[0] - y[1], z[0] - z[1]
+        bx, by, bz = x[2] - x[3], y[2] - y[3], z[2] - z[3]
+        nx, ny, nz = ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx
+        length = np.sqrt(nx * nx + ny * ny + nz * nz)
+        cx, cy, cz = centres[:, 0], centres[:, 1], centres[:, 2]
         with np.errstate(invalid="ignore", divide="ignore"):
-            unit = normal / length[:, None]
-            cos = np.abs(np.einsum("ij,ij->i", unit, ray))
-            off_plane = np.max([np.abs(np.einsum("ij,ij->i", unit, e - centres)) for e in ends],
-                               axis=0)
-            reach_m = np.mean([np.linalg.norm(e - centres, axis=1) for e in ends], axis=0)
+            # |cos| of the normal against the viewing ray (the centre's direction).
+            cos = np.abs(nx * cx + ny * cy + nz * cz) / (
+                length * np.sqrt(cx * cx + cy * cy + cz * cz))
+            ex, ey, ez = x - cx, y - cy, z - cz
+            off_plane = np.max(np.abs(nx * ex + ny * ey + nz * ez), axis=0) / length
+            reach_m = np.mean(np.sqrt(ex * ex + ey * ey + ez * ez), axis=0)
             planar = off_plane <= VIEW_PLANARITY * reach_m
             known = (ok & (length > 0) & planar & np.isfinite(cos)
                      & (cos >= 1.0 / MAX_VIEW_STRETCH))
