@@ -1123,11 +1123,6 @@ def build_scene(cloud: Cloud, params: SceneParams | None = None) -> Scene:
         else:
             walls = _walls(grid.points[roi], heights[roi], up, int(grid.valid.sum()),
                            flat_pts[inl], params, np.random.default_rng(params.ransac_seed))
-            for normal, offset in walls:
-                # On the wall, or behind it as the camera sees it: outside the bin.
-                with np.errstate(invalid="ignore"):
-                    dist = (flat_pts @ normal + offset).reshape(h, w)
-                roi &= ~(dist <= params.wall_distance_m)
     else:
         warnings.append(WARN_NO_SUPPORT)
         # Heights against the lowest visible point along up: the extrusion then goes down
@@ -1139,12 +1134,11 @@ def build_scene(cloud: Cloud, params: SceneParams | None = None) -> Scene:
         if source == "extrinsics":
             walls = _floorless_walls(grid_pts, up, params,
                                      np.random.default_rng(params.ransac_seed))
-            for normal, offset in walls:
-                with np.errstate(invalid="ignore"):
-                    roi &= ~((flat_pts @ normal + offset).reshape(h, w)
-                             <= params.wall_distance_m)
-        above = grid.valid.copy()
+        above = roi.copy()
         extent = None
+    for normal, offset in walls:
+        # On the wall, or behind it as the camera sees it: outside the container.
+        roi &= ~((flat_pts @ normal + offset).reshape(h, w) <= params.wall_distance_m)
     grid_labels = _components(grid, roi, params, focal)
     if support is not None:
         grid_labels = _drop_flat(grid_labels, heights, grid.valid, params)
