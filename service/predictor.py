@@ -230,6 +230,22 @@ class Predictor:
             scene=scene,
         )
 
+    def warm_up(self) -> float:
+        """Answer one small rendered table-top frame with every policy, and return the
+        milliseconds it took: the compiled loops of the suction model and the scene
+        model are compiled (or loaded from their cache) here, at start-up, instead of
+        in a caller's first request."""
+        from service.geometry.synthetic import box_and_cylinder_scene, look_at, render_depth
+
+        start = time.perf_counter()
+        intrinsics = CameraIntrinsics(fx=300.0, fy=300.0, cx=159.5, cy=119.5, width=320,
+                                      height=240)
+        T_base_cam = look_at(np.array([0.1, -0.25, 0.6]), np.zeros(3))
+        depth_m = render_depth(box_and_cylinder_scene(), intrinsics, T_base_cam)
+        for name in self.policies:
+            self.predict(depth_m, intrinsics, T_base_cam, PredictParams(policy=name))
+        return _ms(start)
+
     def score(
         self,
         depth_m: np.ndarray,

@@ -122,10 +122,13 @@ def load_point_scorer(directory: Path) -> Any:
 
 
 def default_predictor_factory(policies: Mapping[str, Any], default_policy: str) -> PredictorLike:
-    """``service.predictor.Predictor`` over ``policies``."""
+    """``service.predictor.Predictor`` over ``policies``, warmed up (``Predictor.warm_up``)
+    so that the first request is answered as fast as the next."""
     from service.predictor import Predictor
 
-    return Predictor(dict(policies), default_policy)
+    predictor = Predictor(dict(policies), default_policy)
+    logger.info("predictor warmed up in %.0f ms", predictor.warm_up())
+    return predictor
 
 
 def default_analytic_policy() -> Any:

@@ -49,6 +49,7 @@ from dataclasses import dataclass, field
 from functools import cache, cached_property
 
 import numpy as np
+from numba import njit
 from scipy import ndimage
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
@@ -961,23 +962,6 @@ def _extruded_com(
     return com
 
 
-def _box_mean(values: np.ndarray, radius_px: int) -> np.ndarray:
-    """Mean over the (2r+1)^2 window of each pixel, the edge pixels repeated outside the
-    image (``scipy.ndimage.uniform_filter(mode="nearest")`` up to float rounding): sums
-    of shifted views, a row pass then a column pass, several times faster at r = 1."""
-    size = 2 * radius_px + 1
-    h, w = values.shape
-    padded = np.pad(values, radius_px, mode="edge")
-    rows = padded[:, 0:w].copy()
-    for k in range(1, size):
-        rows += padded[:, k:k + w]
-    out = rows[0:h].copy()
-    for k in range(1, size):
-        out += rows[k:k + h]
-    out /= size * size
-    return out
-
-
 def smoothed_depth(depth_m: np.ndarray, valid: np.ndarray | None, radius_px: int,
                    max_step_m: float, fill_min_readings: int | None = None) -> np.ndarray:
     """(H, W) float32 depth averaged over a (2r+1)^2 window where every reading of the
@@ -995,25 +979,117 @@ def smoothed_depth(depth_m: np.ndarray, valid: np.ndarray | None, radius_px: int
     ok = valid if valid is not None else np.isfinite(depth) & (depth > 0)
     if radius_px <= 0:
         return np.where(ok, depth, np.nan).astype(np.float32)
-    size = 2 * radius_px + 1
     # Window sums about a reference depth (the median of every 16th reading: any depth
     # near the surface's), so that the float32 sums keep sub-millimetre precision.
     ref = float(np.median(depth[ok][::16])) if ok.any() else 0.0
-    zc = np.where(ok, depth - ref, 0.0).astype(np.float32)
-    count = _box_mean(ok.astype(np.float32), radius_px)
-    total = _box_mean(zc, radius_px)
-    square = _box_mean(zc * zc, radius_px)
-    share = np.maximum(count, 1e-6)
-    mean = total / share
-    var = square / share - mean * mean
-    # A window holding an edge varies by far more than the step allows.
-    agree = var <= (max_step_m / 2) ** 2
-    smooth = ok & (count > 1.0 - 1e-3) & agree
-    fill = np.zeros_like(ok) if fill_min_readings is None else (
-        ~ok & (count * size * size >= max(1, fill_min_readings) - 1e-3) & agree)
-    mean = mean + ref
-    out = np.where(ok, depth, np.nan)
-    return np.where(smooth | fill, mean, out).astype(np.float32)
+    fill_min = -1.0 if fill_min_readings is None else float(max(1, fill_min_readings))
+    return _smooth_windows(depth, np.ascontiguousarray(ok), int(radius_px), np.float32(ref),
+                           np.float32((max_step_m / 2) ** 2), np.float32(fill_min - 1e-3),
+                           fill_min_readings is not None)
+
+
+@njit(cache=True, nogil=True)
+def _row_sums(src: np.ndarray, dst: np.ndarray, radius_px: int) -> None:
+    """``dst[j]`` = the sum of ``src`` over columns j - r .. j + r in order, the edge
+    values repeated outside the row."""
+    w = src.shape[0]
+    for j in range(w):
+        dst[j] = src[min(max(j - radius_px, 0), w - 1)]
+    for k in range(1, 2 * radius_px + 1):
+        # Interior columns read a contiguous shifted run; the edges clamp.
+        lo = min(max(radius_px - k, 0), w)
+        hi = max(min(w + radius_px - k, w), lo)
+        for j in range(lo):
+            dst[j] += src[min(max(j - radius_px + k, 0), w - 1)]
+        for j in range(lo, hi):
+            dst[j] += src[j - radius_px + k]
+        for j in range(hi, w):
+            dst[j] += src[min(max(j - radius_px + k, 0), w - 1)]
+
+
+@njit(cache=True, nogil=True)
+def _column_means(rows: np.ndarray, i: int, radius_px: int, dst: np.ndarray) -> None:
+    """``dst`` = the mean of row sums ``rows`` (H, W) over rows i - r .. i + r (added in
+    order, the edge rows repeated outside the image)."""
+    h = rows.shape[0]
+    first = rows[min(max(i - radius_px, 0), h - 1)]
+    for j in range(dst.shape[0]):
+        dst[j] = first[j]
+    for k in range(1, 2 * radius_px + 1):
+        src = rows[min(max(i - radius_px + k, 0), h - 1)]
+        for j in range(dst.shape[0]):
+            dst[j] += src[j]
+    area = np.float32((2 * radius_px + 1) ** 2)
+    for j in range(dst.shape[0]):
+        dst[j] /= area
+
+
+@njit(cache=True, nogil=True)
+def _box_sums(values: np.ndarray, radius_px: int) -> np.ndarray:
+    """Means over the (2r+1)^2 window of each pixel of (H, W) float32 ``values``, the
+    edge pixels repeated outside the image: a row pass then a column pass, each adding
+    the window's values in order, then one division by the window's size (the float32
+    values of ``scipy.ndimage.uniform_filter(mode="nearest")`` up to rounding)."""
+    h, w = values.shape
+    rows = np.empty((h, w), dtype=np.float32)
+    for i in range(h):
+        _row_sums(values[i], rows[i], radius_px)
+    out = np.empty((h, w), dtype=np.float32)
+    for i in range(h):
+        _column_means(rows, i, radius_px, out[i])
+    return out
+
+
+@njit(cache=True, nogil=True)
+def _smooth_windows(depth: np.ndarray, ok: np.ndarray, radius_px: int, ref: np.float32,
+                    max_var: np.float32, fill_min: np.float32, fill: bool) -> np.ndarray:
+    """``smoothed_depth``'s window statistics and choice per pixel, in float32 about
+    ``ref``, as ``_box_sums`` of the readings' mask, their depths and squares would
+    give them (the window means are taken a row at a time)."""
+    h, w = depth.shape
+    zc = np.empty(w, dtype=np.float32)
+    zc2 = np.empty(w, dtype=np.float32)
+    okf = np.empty(w, dtype=np.float32)
+    rows_n = np.empty((h, w), dtype=np.float32)
+    rows_t = np.empty((h, w), dtype=np.float32)
+    rows_s = np.empty((h, w), dtype=np.float32)
+    for i in range(h):
+        d, good_row = depth[i], ok[i]
+        for j in range(w):
+            z = d[j] - ref if good_row[j] else np.float32(0.0)
+            zc[j] = z
+            zc2[j] = z * z
+            okf[j] = np.float32(1.0) if good_row[j] else np.float32(0.0)
+        _row_sums(okf, rows_n[i], radius_px)
+        _row_sums(zc, rows_t[i], radius_px)
+        _row_sums(zc2, rows_s[i], radius_px)
+    out = np.empty((h, w), dtype=np.float32)
+    n_row = np.empty(w, dtype=np.float32)
+    t_row = np.empty(w, dtype=np.float32)
+    s_row = np.empty(w, dtype=np.float32)
+    side = np.float32(2 * radius_px + 1)
+    whole = np.float32(1.0 - 1e-3)
+    tiny = np.float32(1e-6)
+    nan = np.float32(np.nan)
+    for i in range(h):
+        _column_means(rows_n, i, radius_px, n_row)
+        _column_means(rows_t, i, radius_px, t_row)
+        _column_means(rows_s, i, radius_px, s_row)
+        # Row views: the loop over a row compiles to selects, not branches.
+        o, d, good_row = out[i], depth[i], ok[i]
+        for j in range(w):
+            n = n_row[j]
+            share = max(n, tiny)
+            mean = t_row[j] / share
+            var = s_row[j] / share - mean * mean
+            # A window holding an edge varies by far more than the step allows.
+            agree = var <= max_var
+            good = good_row[j]
+            use = agree & ((good & (n > whole))
+                           | (fill & ~good & (n * side * side >= fill_min)))
+            raw = d[j] if good else nan
+            o[j] = mean + ref if use else raw
+    return out
 
 
 #: Pixels around the instances' bounding box that the smoothing also covers (a cup's

@@ -4,7 +4,9 @@ One implementation for two users: the analytic policy scores candidates on the
 observed cloud, the dataset labeller scores dense samples of true meshes. Both hand in
 a *surface* (anything with ``neighbourhoods`` and ``sample_spacing_m``, e.g.
 ``SurfaceIndex`` over points or ``DepthSurface`` over a depth image) and batches of
-contacts; every step is a batched numpy operation over all (candidate, point) pairs.
+contacts; every step is a batched numpy operation over all (candidate, point) pairs,
+except the seal's pass over them and its ring arithmetic: compiled loops (numba), one
+pass over the pairs instead of a dozen array passes.
 
 The suction frame of a candidate has its origin at the contact and z' = -approach
 (pointing out of the surface, into the cup); rho is the distance from the z' axis.
@@ -38,6 +40,7 @@ from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
+from numba import njit
 from scipy.spatial import cKDTree
 
 from service.geometry.camera import CameraIntrinsics, pixel_rays, project, ray_planes
@@ -181,6 +184,42 @@ def _window_offsets(n: int) -> np.ndarray:
     return np.stack([du[disc], dv[disc]], axis=1)
 
 
+
+@njit(cache=True, nogil=True)
+def _gather_window(uv: np.ndarray, stride: np.ndarray, offsets: np.ndarray,
+                   depth_flat: np.ndarray, rays_x: np.ndarray, rays_y: np.ndarray,
+                   width: int, height: int, centres: np.ndarray, limits: np.ndarray
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``DepthSurface.gather``'s pass over each centre's window: the samples at
+    ``uv + offset * stride`` (inside the image, with a reading) within ``limits``
+    (M,) float32 squared distance of their centre, centre by centre in offset order.
+    float32 arithmetic throughout, as the image's points are."""
+    num, count = uv.shape[0], offsets.shape[0]
+    owner = np.empty(num * count, dtype=np.int64)
+    points = np.empty((num * count, 3), dtype=np.float32)
+    dist_sq = np.empty(num * count, dtype=np.float32)
+    k = 0
+    for m in range(num):
+        cx, cy, cz, limit = centres[m, 0], centres[m, 1], centres[m, 2], limits[m]
+        for o in range(count):
+            col = uv[m, 0] + offsets[o, 0] * stride[m]
+            row = uv[m, 1] + offsets[o, 1] * stride[m]
+            if col < 0 or col >= width or row < 0 or row >= height:
+                continue
+            flat = row * width + col
+            z = depth_flat[flat]
+            x = rays_x[flat] * z
+            y = rays_y[flat] * z
+            dx, dy, dz = x - cx, y - cy, z - cz
+            d = dx * dx + dy * dy + dz * dz
+            if d <= limit:  # False for a missing reading (NaN)
+                owner[k] = m
+                points[k, 0], points[k, 1], points[k, 2] = x, y, z
+                dist_sq[k] = d
+                k += 1
+    return owner[:k].copy(), points[:k].copy(), dist_sq[:k].copy()
+
+
 class DepthSurface:
     """The observed surface of a depth image, queried through the image grid.
 
@@ -262,37 +301,12 @@ class DepthSurface:
         offsets = self._offsets[np.max(np.abs(self._offsets), axis=1) <= half]
         offsets = offsets[np.sum(offsets.astype(np.int64) ** 2, axis=1) <= (half + 1) ** 2]
         height, width = self.depth_m.shape
-        reach = half * stride
-        interior = np.all((uv - reach[:, None] >= 0)
-                          & (uv + reach[:, None] < np.array([width, height])), axis=1)
-        # Offsets as steps in the flattened image; every window inside the image (the
-        # usual case) needs no bounds test.
-        steps = offsets[:, 1].astype(np.int64) * width + offsets[:, 0]
-        centre_flat = uv[:, 1] * width + uv[:, 0]
-        same_stride = bool(np.all(stride == stride[0]))
-        if np.all(interior):
-            flat = centre_flat[:, None] + (steps[None, :] * int(stride[0]) if same_stride
-                                           else steps[None, :] * stride[:, None])
-            z = self._depth_flat[flat]
-        else:
-            step = stride[:, None]
-            cols = uv[:, 0:1] + offsets[None, :, 0] * step
-            rows = uv[:, 1:2] + offsets[None, :, 1] * step
-            inside = (cols >= 0) & (cols < width) & (rows >= 0) & (rows < height)
-            flat = np.where(inside, rows * width + cols, 0)
-            z = np.where(inside, self._depth_flat[flat], np.nan)
-        # The window's points, their distance to the centre, on the (centre, offset)
-        # grid; a missing reading (NaN) is never near.
-        c = centres.astype(np.float32)
-        x = self._rays_x[flat] * z
-        y = self._rays_y[flat] * z
-        dist_sq = (x - c[:, 0:1]) ** 2 + (y - c[:, 1:2]) ** 2 + (z - c[:, 2:3]) ** 2
-        with np.errstate(invalid="ignore"):
-            limit = squared_radius(radius_m, dist_sq.dtype)
-            near = dist_sq <= (limit[:, None] if isinstance(limit, np.ndarray) else limit)
-        owner, _ = np.nonzero(near)
-        points = np.stack([x[near], y[near], z[near]], axis=1)
-        return owner, points, dist_sq[near]
+        with np.errstate(invalid="ignore", over="ignore"):
+            limit = squared_radius(radius_m, np.dtype(np.float32))
+        limits = np.broadcast_to(np.asarray(limit, dtype=np.float32), (len(centres),))
+        return _gather_window(uv, stride, np.ascontiguousarray(offsets, dtype=np.int64),
+                              self._depth_flat, self._rays_x, self._rays_y, width, height,
+                              centres.astype(np.float32), np.ascontiguousarray(limits))
 
     def sample_spacing_m(self, centres_m: np.ndarray, radius_m: float) -> np.ndarray | None:
         # One pixel at depth z spans z / f; strided windows sample every stride-th pixel;
@@ -388,31 +402,6 @@ def suction_frames(approaches: np.ndarray) -> np.ndarray:
     x /= np.linalg.norm(x, axis=1, keepdims=True)
     y = np.cross(z, x)
     return np.stack([x, y, z], axis=1)
-
-
-def _fill_ring_gaps(heights: np.ndarray, max_gap: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Bridge runs of empty (NaN) bins no longer than ``max_gap`` (M,) by linear
-    interpolation around the ring. Returns (filled heights (M, B), ok (M,))."""
-    num, bins = heights.shape
-    valid = np.isfinite(heights)
-    any_valid = valid.any(axis=1)
-    tiled_valid = np.tile(valid, 3)
-    tiled_h = np.tile(np.where(valid, heights, 0.0), 3)
-    pos = np.arange(3 * bins)
-    prev = np.maximum.accumulate(np.where(tiled_valid, pos, -1), axis=1)
-    nxt = np.minimum.accumulate(np.where(tiled_valid, pos, 3 * bins)[:, ::-1], axis=1)[:, ::-1]
-    mid = slice(bins, 2 * bins)
-    p, q = prev[:, mid], nxt[:, mid]
-    gap = np.where(valid, 0, q - p - 1)
-    ok = any_valid & (gap.max(axis=1, initial=0) <= max_gap)
-    p_c = np.clip(p, 0, 3 * bins - 1)
-    q_c = np.clip(q, 0, 3 * bins - 1)
-    rows = np.arange(num)[:, None]
-    hp, hq = tiled_h[rows, p_c], tiled_h[rows, q_c]
-    j = pos[mid][None, :]
-    frac = np.where(q > p, (j - p) / np.maximum(q - p, 1), 0.0)
-    filled = np.where(valid, heights, hp + (hq - hp) * frac)
-    return filled, ok
 
 
 def seal_spacing_radius(cup_radius_m: float, params: SuctionModelParams) -> float:
@@ -524,36 +513,99 @@ def _ring_seal(
         max_gap = np.floor(params.spacing_gap_factor * spacing / bin_arc).astype(np.int64)
     query_radius = seal_query_radius_m(spacing, r, params, stretch)
     owner, points = surface.neighbourhoods(contacts, query_radius)
-    counts = pair_counts(owner, num)
-    d = np.asarray(points, dtype=np.float64) - per_pair(contacts, owner, counts)
-    # Height z' along the cup's axis and distance rho from it; x' and y' (for the
-    # angle) only on the ring.
-    zp = np.einsum("ij,ij->i", d, per_pair(np.ascontiguousarray(frames[:, 2]), owner, counts))
-    rho = np.sqrt(np.maximum(np.einsum("ij,ij->i", d, d) - zp * zp, 0.0))
-    in_window = np.abs(zp) <= height_window
-
-    intruded = np.zeros(num, dtype=bool)
-    hit = in_window & (rho < r) & (zp > params.intrusion_m)
-    intruded[owner[hit]] = True
-
-    ring = in_window & (np.abs(rho - r) < per_pair(band, owner, counts))
-    d_ring = d[ring]
-    ring_axes = per_pair(frames[:, :2], owner[ring])
-    angle = np.arctan2(np.einsum("ij,ij->i", d_ring, ring_axes[:, 1]),
-                       np.einsum("ij,ij->i", d_ring, ring_axes[:, 0]))
-    bin_idx = np.floor((angle + math.pi) / (2 * math.pi) * bins).astype(np.int64) % bins
-    heights_flat = np.full(num * bins, -np.inf)
-    np.maximum.at(heights_flat, owner[ring] * bins + bin_idx, zp[ring])
-    heights = heights_flat.reshape(num, bins)
-    heights[~np.isfinite(heights)] = np.nan
-    heights, ring_ok = _fill_ring_gaps(heights, max_gap)
-
+    heights, intruded = _ring_heights(
+        np.asarray(owner, dtype=np.int64), np.asarray(points),
+        np.ascontiguousarray(contacts, dtype=np.float64),
+        np.ascontiguousarray(frames, dtype=np.float64), np.asarray(band, dtype=np.float64),
+        r, height_window, float(params.intrusion_m), bins)
     chord = 2 * r * math.sin(math.pi / bins)
-    dh = np.diff(np.concatenate([heights, heights[:, :1]], axis=1), axis=1)
-    deform = chord / np.sqrt(chord * chord + np.max(dh * dh, axis=1))
-    fit = np.exp(-params.fit_coefficient * np.var(heights, axis=1))
-    seal = fit * deform
-    return np.where(ring_ok & ~intruded, seal, 0.0), ~ring_ok & ~intruded
+    return _ring_quality(heights, intruded, max_gap, chord, float(params.fit_coefficient))
+
+
+@njit(cache=True, nogil=True)
+def _ring_heights(owner: np.ndarray, points: np.ndarray, contacts: np.ndarray,
+                  frames: np.ndarray, band: np.ndarray, r: float, height_window: float,
+                  intrusion: float, bins: int) -> tuple[np.ndarray, np.ndarray]:
+    """One pass over the (contact, point) pairs: (M, B) the highest z' of each ring
+    bin's points (-inf: none), (M,) bool a point inside the ring rose above
+    ``intrusion``. ``owner`` (K,) is each pair's contact, ``points`` (K, 3)."""
+    num = contacts.shape[0]
+    heights = np.full((num, bins), -np.inf)
+    intruded = np.zeros(num, dtype=np.bool_)
+    for k in range(owner.shape[0]):
+        m = owner[k]
+        d0 = np.float64(points[k, 0]) - contacts[m, 0]
+        d1 = np.float64(points[k, 1]) - contacts[m, 1]
+        d2 = np.float64(points[k, 2]) - contacts[m, 2]
+        # Height along the cup's axis and distance from it; the angle only on the ring.
+        zp = d0 * frames[m, 2, 0] + d1 * frames[m, 2, 1] + d2 * frames[m, 2, 2]
+        if not abs(zp) <= height_window:
+            continue
+        rho = math.sqrt(max(d0 * d0 + d1 * d1 + d2 * d2 - zp * zp, 0.0))
+        if rho < r and zp > intrusion:
+            intruded[m] = True
+        if abs(rho - r) < band[m]:
+            angle = math.atan2(
+                d0 * frames[m, 1, 0] + d1 * frames[m, 1, 1] + d2 * frames[m, 1, 2],
+                d0 * frames[m, 0, 0] + d1 * frames[m, 0, 1] + d2 * frames[m, 0, 2])
+            b = int(math.floor((angle + math.pi) / (2 * math.pi) * bins)) % bins
+            if zp > heights[m, b]:
+                heights[m, b] = zp
+    return heights, intruded
+
+
+@njit(cache=True, nogil=True)
+def _ring_quality(heights: np.ndarray, intruded: np.ndarray, max_gap: np.ndarray,
+                  chord: float, fit_coefficient: float) -> tuple[np.ndarray, np.ndarray]:
+    """(seal (M,), gaps (M,) bool) of the rings' bin heights (M, B) (-inf: empty):
+    runs of empty bins no longer than ``max_gap`` (M,) are bridged by linear
+    interpolation around the ring; a longer run (or an empty ring) fails the seal and,
+    where nothing ``intruded``, counts as gaps. deform = chord / the longest ring edge,
+    fit = exp(-fit_coefficient * Var(h))."""
+    num, bins = heights.shape
+    seal = np.zeros(num)
+    gaps = np.zeros(num, dtype=np.bool_)
+    filled = np.empty(bins)
+    for m in range(num):
+        h = heights[m]
+        first = -1
+        for b in range(bins):
+            if h[b] > -np.inf:
+                first = b
+                break
+        ok = first >= 0
+        if ok:
+            longest = 0
+            prev = first  # position along the unrolled ring
+            for s in range(1, bins + 1):
+                b = (first + s) % bins
+                if h[b] > -np.inf:
+                    gap = first + s - prev - 1
+                    longest = max(longest, gap)
+                    lo = h[prev % bins]
+                    for t in range(1, gap + 1):
+                        filled[(prev + t) % bins] = lo + (h[b] - lo) * (t / (gap + 1))
+                    filled[b] = h[b]
+                    prev = first + s
+            ok = longest <= max_gap[m]
+        if intruded[m]:
+            continue
+        if not ok:
+            gaps[m] = True
+            continue
+        steepest = 0.0
+        mean = 0.0
+        for b in range(bins):
+            step = filled[(b + 1) % bins] - filled[b]
+            steepest = max(steepest, step * step)
+            mean += filled[b]
+        mean /= bins
+        var = 0.0
+        for b in range(bins):
+            var += (filled[b] - mean) ** 2
+        var /= bins
+        seal[m] = math.exp(-fit_coefficient * var) * (chord / math.sqrt(chord * chord + steepest))
+    return seal, gaps
 
 
 def wrench_scores(

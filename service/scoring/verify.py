@@ -37,6 +37,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field, fields, replace
 
 import numpy as np
+from numba import njit
 
 from service.geometry.camera import CameraIntrinsics, pixels_in_mask, project
 from service.geometry.cloud import box_mask
@@ -52,7 +53,6 @@ from service.scoring.suction import (
     SuctionScores,
     Surface,
     collision_mask,
-    per_pair,
     seal_query_radius_m,
     seal_scores,
     seal_spacing_radius,
@@ -208,24 +208,51 @@ def seal_query_radius(
     return seal_query_radius_m(spacing, cup_radius_m, params)
 
 
+@njit(cache=True, nogil=True)
+def _footprint_moments(owner: np.ndarray, points: np.ndarray, contacts: np.ndarray
+                       ) -> tuple[np.ndarray, np.ndarray]:
+    """(readings (M,) float64, covariances (M, 3, 3)) of each contact's (M, 3) readings,
+    from one pass over the (contact, point) pairs (``owner`` (K,), ``points`` (K, 3)):
+    the offsets from the contact summed in pair order, covariance = E[d d^T] - E[d]
+    E[d]^T."""
+    num = contacts.shape[0]
+    counts = np.zeros(num)
+    first = np.zeros((num, 3))
+    second = np.zeros((num, 3, 3))
+    for k in range(owner.shape[0]):
+        m = owner[k]
+        d0 = np.float64(points[k, 0]) - contacts[m, 0]
+        d1 = np.float64(points[k, 1]) - contacts[m, 1]
+        d2 = np.float64(points[k, 2]) - contacts[m, 2]
+        counts[m] += 1.0
+        first[m, 0] += d0
+        first[m, 1] += d1
+        first[m, 2] += d2
+        second[m, 0, 0] += d0 * d0
+        second[m, 0, 1] += d0 * d1
+        second[m, 0, 2] += d0 * d2
+        second[m, 1, 1] += d1 * d1
+        second[m, 1, 2] += d1 * d2
+        second[m, 2, 2] += d2 * d2
+    cov = np.empty((num, 3, 3))
+    for m in range(num):
+        safe = max(counts[m], 1.0)
+        for i in range(3):
+            for j in range(i, 3):
+                cov[m, i, j] = cov[m, j, i] = (second[m, i, j] / safe
+                                               - (first[m, i] / safe) * (first[m, j] / safe))
+    return counts, cov
+
+
 def footprint_normals(
     surface: Surface, contacts_cam_m: np.ndarray, radius_m: float
 ) -> np.ndarray:
     """Unit normals (M, 3) of the plane fitted to the readings within ``radius_m`` of each
     contact (camera frame), oriented toward the camera."""
     contacts = np.asarray(contacts_cam_m, dtype=np.float64).reshape(-1, 3)
-    num = len(contacts)
     owner, points = surface.neighbourhoods(contacts, radius_m)
-    d = np.asarray(points, dtype=np.float64) - per_pair(contacts, owner)
-    counts = np.bincount(owner, minlength=num).astype(np.float64)
-    safe = np.maximum(counts, 1.0)
-    sums = np.stack([np.bincount(owner, d[:, i], minlength=num) for i in range(3)], 1)
-    mean = sums / safe[:, None]
-    cov = np.empty((num, 3, 3))
-    for i in range(3):
-        for j in range(i, 3):
-            second = np.bincount(owner, d[:, i] * d[:, j], minlength=num) / safe
-            cov[:, i, j] = cov[:, j, i] = second - mean[:, i] * mean[:, j]
+    counts, cov = _footprint_moments(np.asarray(owner, dtype=np.int64), np.asarray(points),
+                                     np.ascontiguousarray(contacts))
     normals = smallest_eigenvectors(cov)
     few = counts < 3
     normals[few] = -contacts[few] / np.linalg.norm(contacts[few], axis=1, keepdims=True)

@@ -11,7 +11,13 @@ from service.geometry.synthetic import Box, Cylinder, Scene, look_at, render_dep
 from service.geometry.transform import transform_points
 from service.policies.analytic import ANALYTIC_PREPROCESS
 from service.scene import build_scene
-from service.scene.model import WARN_UP_FROM_PLANE, SceneParams, _box_mean, _reads_in_a_lattice
+from service.scene.model import (
+    WARN_UP_FROM_PLANE,
+    SceneParams,
+    _box_sums,
+    _reads_in_a_lattice,
+    smoothed_depth,
+)
 
 INTR = CameraIntrinsics(fx=600.0, fy=600.0, cx=319.5, cy=239.5, width=640, height=480)
 T_BASE_CAM = look_at(np.array([0.05, -0.30, 0.70]), np.array([0.05, 0.02, 0.0]))
@@ -108,8 +114,6 @@ def test_instance_at_pixels_reads_the_grid(depth):
 
 
 def test_holes_where_the_readings_agree_are_filled_and_edges_stay_holes() -> None:
-    from service.scene.model import smoothed_depth
-
     depth = np.full((40, 60), 0.6, dtype=np.float32)
     depth[:, 30:] = 0.5  # a 10 cm step: an edge
     depth += np.random.default_rng(0).normal(0.0, 0.0005, depth.shape).astype(np.float32)
@@ -140,7 +144,7 @@ def test_sparse_readings_count_as_a_wider_sample_spacing() -> None:
     assert abs(float(ratio[0]) - np.sqrt(2.0)) < 0.1
 
 
-def test_box_mean_is_scipys_nearest_mode_uniform_filter():
+def test_box_sums_are_scipys_nearest_mode_uniform_filter():
     from scipy import ndimage
 
     rng = np.random.default_rng(5)
@@ -149,9 +153,60 @@ def test_box_mean_is_scipys_nearest_mode_uniform_filter():
         mask = (rng.random((31, 47)) > 0.4).astype(np.float32)
         for x in (values, mask):
             want = ndimage.uniform_filter(x, 2 * radius + 1, mode="nearest")
-            got = _box_mean(x, radius)
+            got = _box_sums(x, radius)
             assert got.dtype == np.float32 and got.shape == x.shape
             assert np.allclose(got, want, rtol=0, atol=1e-7)
+
+
+def _reference_box_mean(values: np.ndarray, radius: int) -> np.ndarray:
+    """Window means as sums of shifted views (the array formulation of ``_box_sums``)."""
+    size = 2 * radius + 1
+    h, w = values.shape
+    padded = np.pad(values, radius, mode="edge")
+    rows = padded[:, 0:w].copy()
+    for k in range(1, size):
+        rows += padded[:, k:k + w]
+    out = rows[0:h].copy()
+    for k in range(1, size):
+        out += rows[k:k + h]
+    out /= size * size
+    return out
+
+
+def _reference_smoothed_depth(depth, ok, radius, max_step_m, fill_min_readings):
+    size = 2 * radius + 1
+    ref = float(np.median(depth[ok][::16])) if ok.any() else 0.0
+    zc = np.where(ok, depth - ref, 0.0).astype(np.float32)
+    count = _reference_box_mean(ok.astype(np.float32), radius)
+    total = _reference_box_mean(zc, radius)
+    square = _reference_box_mean(zc * zc, radius)
+    share = np.maximum(count, 1e-6)
+    mean = total / share
+    var = square / share - mean * mean
+    agree = var <= (max_step_m / 2) ** 2
+    smooth = ok & (count > 1.0 - 1e-3) & agree
+    fill = np.zeros_like(ok) if fill_min_readings is None else (
+        ~ok & (count * size * size >= max(1, fill_min_readings) - 1e-3) & agree)
+    return np.where(smooth | fill, mean + ref, np.where(ok, depth, np.nan)).astype(np.float32)
+
+
+@pytest.mark.parametrize("radius", [1, 2])
+@pytest.mark.parametrize("fill", [None, 3])
+def test_the_compiled_smoothing_equals_the_array_formulation(radius, fill):
+    """``smoothed_depth``'s compiled loops give the float32 values of the shifted-view
+    sums, bit for bit, on a noisy stepped surface with dropouts and empty rows."""
+    rng = np.random.default_rng(radius * 10 + (fill or 0))
+    depth = np.full((57, 83), 0.7, dtype=np.float32)
+    depth[:, 40:] = 0.64
+    depth[20:30, 10:20] = 0.698
+    depth += rng.normal(0.0, 0.0015, depth.shape).astype(np.float32)
+    ok = rng.random(depth.shape) > 0.03
+    ok[1::4, :30] = False
+    got = smoothed_depth(np.where(ok, depth, 0.0), ok, radius, 0.008, fill)
+    want = _reference_smoothed_depth(np.where(ok, depth, 0.0).astype(np.float32), ok, radius,
+                                     0.008, fill)
+    np.testing.assert_array_equal(got, want)
+    assert np.any(np.isnan(got)) and np.any(got[ok] != depth[ok])
 
 
 def _shiny_box_depth(keep_quarters: tuple[tuple[int, int], ...]):
