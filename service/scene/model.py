@@ -51,14 +51,13 @@ from functools import cache, cached_property
 import numpy as np
 from numba import njit
 from scipy import ndimage
-from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import connected_components
 from scipy.spatial import ConvexHull, QhullError
 
 from service.geometry.camera import strided_rays, valid_depth_mask
 from service.geometry.plane import Plane, fit_plane_lstsq
 from service.geometry.preprocess import Cloud
 from service.geometry.transform import transform_points
+from service.scene.components import connected_labels
 from service.scoring.suction import DepthSurface
 
 WARN_UP_FROM_PLANE = (
@@ -359,38 +358,48 @@ class Scene:
                 return rows
         return np.zeros(0, dtype=np.int64)
 
-    @cached_property
-    def _next_to_labelled(self) -> np.ndarray:
-        """(h, w) bool: grid cells within one cell (8-neighbourhood) of an instance's."""
-        return ndimage.binary_dilation(self.grid_labels >= 0, np.ones((3, 3), bool))
-
     def instance_at_pixels(self, pixels_uv: np.ndarray) -> np.ndarray:
         """(M,) int64 instance id at each pixel (M, 2): that of the nearest of the four
         surrounding grid cells that has one (-1: none), so a pixel on an object's rim
         is not given the background just past it."""
-        uv = np.asarray(pixels_uv, dtype=np.float64).reshape(-1, 2)
-        h, w = self.grid_labels.shape
-        ok = np.all(np.isfinite(uv), axis=1)
-        g = np.where(ok[:, None], uv, 0.0) / self.grid_stride
-        col = np.clip(np.rint(g[:, 0]), 0, w - 1).astype(np.int64)
-        row = np.clip(np.rint(g[:, 1]), 0, h - 1).astype(np.int64)
-        best = np.where(ok, self.grid_labels[row, col], -1)
-        # Only where the nearest cell has none but a cell next to it has one: the other
-        # cells around the pixel.
-        miss = np.flatnonzero(ok & (best < 0) & self._next_to_labelled[row, col])
-        if len(miss):
-            gm = g[miss]
-            sub = np.full(len(miss), -1, dtype=np.int64)
-            sub_d = np.full(len(miss), np.inf)
-            for cu in (np.floor(gm[:, 0]), np.ceil(gm[:, 0])):
-                for cv in (np.floor(gm[:, 1]), np.ceil(gm[:, 1])):
-                    lab = self.grid_labels[np.clip(cv, 0, h - 1).astype(np.int64),
-                                           np.clip(cu, 0, w - 1).astype(np.int64)]
-                    d = (cu - gm[:, 0]) ** 2 + (cv - gm[:, 1]) ** 2
-                    take = (lab >= 0) & (d < sub_d)
-                    sub[take], sub_d[take] = lab[take], d[take]
-            best[miss] = sub
-        return best
+        uv = np.ascontiguousarray(pixels_uv, dtype=np.float64).reshape(-1, 2)
+        return _instance_at(uv, np.ascontiguousarray(self.grid_labels, dtype=np.int64),
+                            float(self.grid_stride))
+
+
+@njit(cache=True, nogil=True)
+def _instance_at(uv: np.ndarray, labels: np.ndarray, stride: float) -> np.ndarray:
+    """``Scene.instance_at_pixels`` over the grid's ``labels`` (h, w): the nearest cell's
+    label; where it has none but a cell of its 8-neighbourhood has one, the label of
+    the nearest of the four cells around the pixel that has one (the first on ties,
+    floor before ceiling, column before row)."""
+    h, w = labels.shape
+    out = np.full(uv.shape[0], -1, dtype=np.int64)
+    for i in range(uv.shape[0]):
+        if not (np.isfinite(uv[i, 0]) and np.isfinite(uv[i, 1])):
+            continue
+        gu, gv = uv[i, 0] / stride, uv[i, 1] / stride
+        # Clipped as floats: a pixel far off the image must not overflow an integer.
+        col = int(min(max(np.rint(gu), 0.0), w - 1.0))
+        row = int(min(max(np.rint(gv), 0.0), h - 1.0))
+        best = labels[row, col]
+        if best < 0:
+            near = False
+            for r in range(max(row - 1, 0), min(row + 2, h)):
+                for c in range(max(col - 1, 0), min(col + 2, w)):
+                    near = near or labels[r, c] >= 0
+            if near:
+                best_d = np.inf
+                for cu in (np.floor(gu), np.ceil(gu)):
+                    for cv in (np.floor(gv), np.ceil(gv)):
+                        lab = labels[int(min(max(cv, 0.0), h - 1.0)),
+                                     int(min(max(cu, 0.0), w - 1.0))]
+                        du, dv = cu - gu, cv - gv
+                        d = du * du + dv * dv
+                        if lab >= 0 and d < best_d:
+                            best, best_d = lab, d
+        out[i] = best
+    return out
 
 
 @dataclass(frozen=True)
@@ -699,10 +708,7 @@ def _components(grid: _Grid, roi: np.ndarray, params: SceneParams, focal: float)
                                                                            link_flat[ib])
             rows.append(ia[near])
             cols.append(ib[near])
-    r, c = np.concatenate(rows), np.concatenate(cols)
-    graph = coo_matrix((np.ones(len(r), dtype=np.int8), (r, c)), shape=(h * w, h * w))
-    _, labels = connected_components(graph, directed=False)
-    labels = labels.reshape(h, w)
+    labels = connected_labels(h * w, np.concatenate(rows), np.concatenate(cols)).reshape(h, w)
     out = np.full((h, w), -1, dtype=np.int64)
     roi_labels = labels[roi]
     uniq, inverse, counts = np.unique(roi_labels, return_inverse=True, return_counts=True)
@@ -770,10 +776,7 @@ def _cut_by_border(grid: _Grid, above: np.ndarray, steep: np.ndarray, labels: np
             close = _distance(points[ib], points[ia]) <= params.cut_link_m
         rows.append(ia[close])
         cols.append(ib[close])
-    r, c = np.concatenate(rows), np.concatenate(cols)
-    graph = coo_matrix((np.ones(len(r), dtype=np.int8), (r, c)), shape=(h * w, h * w))
-    _, comp = connected_components(graph, directed=False)
-    comp = comp.reshape(h, w)
+    comp = connected_labels(h * w, np.concatenate(rows), np.concatenate(cols)).reshape(h, w)
     reach = np.zeros(int(comp.max()) + 1, dtype=bool)
     reach[comp[above & border]] = True
     on = labels >= 0
@@ -800,9 +803,7 @@ def _touch_groups(grid: _Grid, labels: np.ndarray, num: int, link_m: float) -> n
             close = _distance(pb, pa) <= link_m
         pairs.append(np.stack([la[sel][close], lb[sel][close]], axis=1))
     edges = np.concatenate(pairs)
-    graph = coo_matrix((np.ones(len(edges), dtype=np.int8), (edges[:, 0], edges[:, 1])),
-                       shape=(num, num))
-    return connected_components(graph, directed=False)[1].astype(np.int64)
+    return connected_labels(num, edges[:, 0], edges[:, 1])
 
 
 def _hole_coms(unread: np.ndarray, labels: np.ndarray, num: int, unseen: np.ndarray,
@@ -845,8 +846,7 @@ def _hole_coms(unread: np.ndarray, labels: np.ndarray, num: int, unseen: np.ndar
     if len(edges) == 0:
         return out, out_top, out_group
     ends = (edges // nodes, edges % nodes)
-    graph = coo_matrix((np.ones(len(edges), dtype=np.int8), ends), shape=(nodes, nodes))
-    group = connected_components(graph, directed=False)[1]
+    group = connected_labels(nodes, ends[0], ends[1])
     linked = np.zeros(nodes, dtype=bool)
     linked[ends[0]] = True
     linked[ends[1]] = True

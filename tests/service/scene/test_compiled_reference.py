@@ -1,0 +1,95 @@
+"""The scene model's compiled loops against what they replaced: ``connected_labels``
+against scipy's ``connected_components`` (the same labels, numbered the same way), the
+pixel-to-instance lookup against its array formulation."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+
+from service.scene.components import connected_labels
+
+
+def _scipy_labels(num: int, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    graph = coo_matrix((np.ones(len(a), dtype=np.int8), (a, b)), shape=(num, num))
+    return connected_components(graph, directed=False)[1]
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.integers(1, 60).flatmap(lambda n: st.tuples(
+    st.just(n), st.lists(st.tuples(st.integers(0, n - 1), st.integers(0, n - 1)),
+                         max_size=3 * n))))
+def test_labels_equal_scipys_connected_components(graph) -> None:
+    num, edges = graph
+    a = np.array([e[0] for e in edges], dtype=np.int64)
+    b = np.array([e[1] for e in edges], dtype=np.int64)
+    np.testing.assert_array_equal(connected_labels(num, a, b), _scipy_labels(num, a, b))
+
+
+def test_a_grid_graph_of_many_components() -> None:
+    """A 120 x 160 grid whose cells link to their right and lower neighbours at random,
+    as the scene model's links do."""
+    rng = np.random.default_rng(0)
+    h, w = 120, 160
+    ids = np.arange(h * w).reshape(h, w)
+    a = np.concatenate([ids[:, :-1].ravel(), ids[:-1, :].ravel()])
+    b = np.concatenate([ids[:, 1:].ravel(), ids[1:, :].ravel()])
+    keep = rng.random(len(a)) < 0.45
+    labels = connected_labels(h * w, a[keep], b[keep])
+    np.testing.assert_array_equal(labels, _scipy_labels(h * w, a[keep], b[keep]))
+    assert 100 < labels.max() < h * w
+
+
+def test_edge_ends_of_different_lengths_are_refused() -> None:
+    with pytest.raises(ValueError, match="differ in length"):
+        connected_labels(3, np.array([0, 1]), np.array([1]))
+
+
+def _reference_instance_at(uv: np.ndarray, labels: np.ndarray, stride: float) -> np.ndarray:
+    """``Scene.instance_at_pixels`` as array passes (the formulation it replaced)."""
+    from scipy import ndimage
+
+    h, w = labels.shape
+    ok = np.all(np.isfinite(uv), axis=1)
+    g = np.where(ok[:, None], uv, 0.0) / stride
+    col = np.clip(np.rint(g[:, 0]), 0, w - 1).astype(np.int64)
+    row = np.clip(np.rint(g[:, 1]), 0, h - 1).astype(np.int64)
+    best = np.where(ok, labels[row, col], -1)
+    next_to = ndimage.binary_dilation(labels >= 0, np.ones((3, 3), bool))
+    miss = np.flatnonzero(ok & (best < 0) & next_to[row, col])
+    gm = g[miss]
+    sub = np.full(len(miss), -1, dtype=np.int64)
+    sub_d = np.full(len(miss), np.inf)
+    for cu in (np.floor(gm[:, 0]), np.ceil(gm[:, 0])):
+        for cv in (np.floor(gm[:, 1]), np.ceil(gm[:, 1])):
+            lab = labels[np.clip(cv, 0, h - 1).astype(np.int64),
+                         np.clip(cu, 0, w - 1).astype(np.int64)]
+            d = (cu - gm[:, 0]) ** 2 + (cv - gm[:, 1]) ** 2
+            take = (lab >= 0) & (d < sub_d)
+            sub[take], sub_d[take] = lab[take], d[take]
+    best[miss] = sub
+    return best
+
+
+def test_the_compiled_instance_lookup_equals_the_array_passes() -> None:
+    """Pixels on, beside and between instances, on half-cell ties, off the image, far
+    off it and NaN."""
+    from service.scene.model import _instance_at
+
+    rng = np.random.default_rng(4)
+    labels = np.full((60, 80), -1, dtype=np.int64)
+    for k in range(6):
+        r, c = rng.integers(0, 55), rng.integers(0, 75)
+        labels[r:r + rng.integers(2, 12), c:c + rng.integers(2, 12)] = k
+    uv = np.concatenate([
+        rng.uniform(-20, 340, (4000, 2)),
+        rng.integers(0, 80, (500, 2)) * 4.0 + 2.0,  # exactly between two cells
+        np.array([[np.nan, 3.0], [5.0, np.inf], [1e30, -1e30], [-7.0, 1e12]]),
+    ])
+    got = _instance_at(uv, labels, 4.0)
+    np.testing.assert_array_equal(got, _reference_instance_at(uv, labels, 4.0))
+    assert np.any(got >= 0) and np.any(got < 0)
