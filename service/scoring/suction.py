@@ -656,16 +656,31 @@ def collision_mask(
     centres = contacts + frames[:, 2] * (near + far) / 2
     radius = math.hypot((far - near) / 2, cup_radius_m)
     owner, points = obstacles.neighbourhoods(centres, radius)
-    counts = pair_counts(owner, num)
-    d = np.asarray(points, dtype=np.float64) - per_pair(contacts, owner, counts)
-    local = np.einsum("kij,kj->ki", per_pair(frames, owner, counts), d)
-    inside = (
-        (local[:, 2] >= near)
-        & (local[:, 2] <= far)
-        & (local[:, 0] ** 2 + local[:, 1] ** 2 < cup_radius_m**2)
-    )
-    hit = np.zeros(num, dtype=bool)
-    hit[owner[inside]] = True
+    return _cup_hits(np.asarray(owner, dtype=np.int64), np.asarray(points),
+                     np.ascontiguousarray(contacts), np.ascontiguousarray(frames, dtype=np.float64),
+                     float(near), float(far), float(cup_radius_m) ** 2)
+
+
+@njit(cache=True, nogil=True)
+def _cup_hits(owner: np.ndarray, points: np.ndarray, contacts: np.ndarray, frames: np.ndarray,
+              near: float, far: float, radius_sq: float) -> np.ndarray:
+    """(M,) bool: some (contact, point) pair's point lies in its contact's cup body,
+    ``near`` to ``far`` along z' and within the radius of the z' axis."""
+    hit = np.zeros(contacts.shape[0], dtype=np.bool_)
+    for k in range(owner.shape[0]):
+        m = owner[k]
+        if hit[m]:
+            continue
+        d0 = np.float64(points[k, 0]) - contacts[m, 0]
+        d1 = np.float64(points[k, 1]) - contacts[m, 1]
+        d2 = np.float64(points[k, 2]) - contacts[m, 2]
+        z = frames[m, 2, 0] * d0 + frames[m, 2, 1] * d1 + frames[m, 2, 2] * d2
+        if z < near or z > far:
+            continue
+        x = frames[m, 0, 0] * d0 + frames[m, 0, 1] * d1 + frames[m, 0, 2] * d2
+        y = frames[m, 1, 0] * d0 + frames[m, 1, 1] * d1 + frames[m, 1, 2] * d2
+        if x * x + y * y < radius_sq:
+            hit[m] = True
     return hit
 
 

@@ -234,3 +234,27 @@ def test_the_compiled_footprint_moments_equal_the_bincount_sums():
     np.testing.assert_array_equal(got_counts, counts)
     np.testing.assert_array_equal(got, want)
     assert np.all(np.isfinite(got))
+
+
+def test_the_compiled_cup_body_test_equals_the_array_passes():
+    """``collision_mask`` against the cup body as array passes over the pairs, for cups
+    on the box and the can, tilted at random (some graze the box's side)."""
+    from service.scoring.suction import collision_mask
+
+    rng = np.random.default_rng(9)
+    surface, contacts = _rendered_surface(0.05, seed=3)
+    approaches = _approaches(contacts, rng)
+    params = SuctionModelParams()
+    frames = suction_frames(approaches)
+    near, far = params.collision_near_m, params.collision_far_m
+    centres = contacts + frames[:, 2] * (near + far) / 2
+    owner, points = surface.neighbourhoods(centres, math.hypot((far - near) / 2, CUP_R))
+    d = np.asarray(points, dtype=np.float64) - contacts[owner]
+    local = np.einsum("kij,kj->ki", frames[owner], d)
+    inside = ((local[:, 2] >= near) & (local[:, 2] <= far)
+              & (local[:, 0] ** 2 + local[:, 1] ** 2 < CUP_R ** 2))
+    want = np.zeros(len(contacts), dtype=bool)
+    want[owner[inside]] = True
+    got = collision_mask(surface, contacts, approaches, CUP_R, params)
+    np.testing.assert_array_equal(got, want)
+    assert 0 < got.sum() < len(got)
