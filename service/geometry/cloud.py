@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 import open3d as o3d
+from numba import njit
 from scipy.spatial import cKDTree
 
 #: KD-tree queries use both cores of the serving machine.
@@ -52,51 +53,82 @@ def voxel_downsample(points_m: np.ndarray, voxel_size_m: float) -> np.ndarray:
     num = points_m.shape[0]
     if num == 0 or voxel_size_m <= 0:
         return np.arange(num, dtype=np.int64)
-    # Column-wise on contiguous copies: (N, 3) reductions along axis 0 are strided and
-    # several times slower on a 300k-point image cloud.
-    keys = np.zeros(num, dtype=np.int64)
-    dist_sq = np.zeros(num, dtype=np.float64)
-    for axis in range(3):
-        scaled = np.true_divide(points_m[:, axis], voxel_size_m, dtype=np.float64)
-        cell = np.floor(scaled)
-        scaled -= cell
-        scaled -= 0.5
-        scaled *= scaled
-        dist_sq += scaled
-        cell_int = cell.astype(np.int64)
-        low, high = int(cell_int.min()), int(cell_int.max())
-        cell_int -= low
-        keys *= high - low + 1
-        keys += cell_int
-    # Squared distance to the voxel centre is in [0, 0.75] voxel units; quantised, it
-    # and then the input position break ties inside a voxel, all packed into one integer
-    # whose plain sort (several times faster than an argsort) groups the voxels.
-    rank = (dist_sq * (_CENTRE_RANK_LEVELS / 0.75)).astype(np.int64)
     per_voxel = (_CENTRE_RANK_LEVELS + 1) * num
-    if int(keys.max()) >= np.iinfo(np.int64).max // per_voxel:
+    cells, rank, spans = _voxel_cells(np.asarray(points_m), float(voxel_size_m),
+                                      _CENTRE_RANK_LEVELS)
+    # Voxel keys as mixed-radix numbers of the three cell indices (from their minima).
+    if int(np.prod(spans.astype(object))) >= np.iinfo(np.int64).max // per_voxel:
+        keys = (cells[:, 0] * spans[1] + cells[:, 1]) * spans[2] + cells[:, 2]
         order = np.lexsort((np.arange(num), rank, keys))
         sorted_keys = keys[order]
         first = np.r_[True, sorted_keys[1:] != sorted_keys[:-1]]
         rows = order[first]
     else:
-        # The voxel's winner is the smallest packed key it holds, so each run of
-        # consecutive points in one voxel (a back-projected image's row crosses a voxel in
-        # a few pixels) need only send its smallest to the sort: the same rows, for a
+        # Squared distance to the voxel centre is in [0, 0.75] voxel units; quantised, it
+        # and then the input position break ties inside a voxel, all packed into one
+        # integer whose plain sort (several times faster than an argsort) groups the
+        # voxels. The voxel's winner is the smallest packed key it holds, so each run of
+        # consecutive points in one voxel (a back-projected image's row crosses a voxel
+        # in a few pixels) need only send its smallest to the sort: the same rows, for a
         # sort of a third to a half as many keys.
-        starts = np.flatnonzero(np.r_[True, keys[1:] != keys[:-1]])
-        keys *= _CENTRE_RANK_LEVELS + 1
-        keys += rank
-        keys *= num
-        keys += np.arange(num)
-        if len(starts) < num:
-            keys = np.minimum.reduceat(keys, starts)
-        packed = np.sort(keys)
+        packed = np.sort(_packed_run_minima(cells, rank, spans, _CENTRE_RANK_LEVELS))
         sorted_keys = packed // per_voxel
         first = np.r_[True, sorted_keys[1:] != sorted_keys[:-1]]
         rows = packed[first] % num
     keep = np.zeros(num, dtype=bool)
     keep[rows] = True
     return np.flatnonzero(keep)
+
+
+@njit(cache=True, nogil=True)
+def _voxel_cells(points: np.ndarray, voxel_size_m: float, levels: int
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """((N, 3) int64 voxel cell of each point counted from the smallest along each axis,
+    (N,) int64 its squared distance to the cell's centre quantised to ``levels`` over
+    [0, 0.75] voxel units, (3,) int64 the cells' span along each axis)."""
+    num = points.shape[0]
+    cells = np.empty((num, 3), dtype=np.int64)
+    rank = np.empty(num, dtype=np.int64)
+    low = np.full(3, np.iinfo(np.int64).max, dtype=np.int64)
+    high = np.full(3, np.iinfo(np.int64).min, dtype=np.int64)
+    scale = levels / 0.75
+    for i in range(num):
+        dist_sq = 0.0
+        for axis in range(3):
+            scaled = np.float64(points[i, axis]) / voxel_size_m
+            cell = np.floor(scaled)
+            offset = scaled - cell - 0.5
+            dist_sq += offset * offset
+            c = np.int64(cell)
+            cells[i, axis] = c
+            low[axis] = min(low[axis], c)
+            high[axis] = max(high[axis], c)
+        rank[i] = np.int64(dist_sq * scale)
+    for i in range(num):
+        for axis in range(3):
+            cells[i, axis] -= low[axis]
+    return cells, rank, high - low + 1
+
+
+@njit(cache=True, nogil=True)
+def _packed_run_minima(cells: np.ndarray, rank: np.ndarray, spans: np.ndarray, levels: int
+                       ) -> np.ndarray:
+    """(R,) int64 the smallest packed key (voxel, rank, input position) of each run of
+    consecutive points in one voxel."""
+    num = cells.shape[0]
+    out = np.empty(num, dtype=np.int64)
+    runs = 0
+    previous = -1
+    for i in range(num):
+        key = (cells[i, 0] * spans[1] + cells[i, 1]) * spans[2] + cells[i, 2]
+        packed = (key * (levels + 1) + rank[i]) * num + i
+        if key != previous:
+            out[runs] = packed
+            runs += 1
+            previous = key
+        elif packed < out[runs - 1]:
+            out[runs - 1] = packed
+    return out[:runs].copy()
 
 
 def _o3d_cloud(points_m: np.ndarray) -> o3d.geometry.PointCloud:
