@@ -30,6 +30,7 @@ from typing import Literal
 import numpy as np
 from PIL import Image
 
+from service.codecs.png16 import read_png_gray16
 from service.errors import DecodeError, InvalidFieldError, PayloadTooLargeError
 
 logger = logging.getLogger(__name__)
@@ -156,7 +157,8 @@ def _native(array: np.ndarray, dtype: np.dtype) -> np.ndarray:
 
 
 def decode_png_depth(data: bytes, *, max_pixels: int, field: str = "depth.data") -> np.ndarray:
-    """16-bit grayscale PNG bytes → (H, W) uint16 array."""
+    """16-bit grayscale PNG bytes → (H, W) uint16 array (``service.codecs.png16``; Pillow
+    for an interlaced file)."""
     width, height, bit_depth, colour_type = _png_header(data, field=field)
     _check_pixels(width, height, max_pixels, field=field)
     if bit_depth != _DEPTH_BIT_DEPTH or colour_type != _PNG_GRAYSCALE:
@@ -164,6 +166,9 @@ def decode_png_depth(data: bytes, *, max_pixels: int, field: str = "depth.data")
         raise InvalidFieldError(
             f"depth PNG must be 16-bit grayscale, got {bit_depth}-bit {kind}", field=field
         )
+    direct = read_png_gray16(data, width, height, field=field)
+    if direct is not None:
+        return direct
     array, mode = _open_with_pillow(data, "PNG", max_pixels, field=field)
     if mode not in _PIL_UINT16_MODES or array.ndim != 2:
         raise InvalidFieldError(f"depth PNG must be 16-bit grayscale, got mode {mode}",

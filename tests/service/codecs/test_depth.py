@@ -130,10 +130,13 @@ def test_png_bad_signature_is_400() -> None:
 
 
 def test_pillow_bomb_guard_is_mapped_to_413(monkeypatch: pytest.MonkeyPatch) -> None:
-    # Our limit above Pillow's: Pillow's own guard fires and must become a 413, not a 500.
+    # Our limit above Pillow's: Pillow's own guard fires and must become a 413, not a 500
+    # (a mask PNG and a depth TIFF are decoded by Pillow).
     monkeypatch.setattr(Image, "MAX_IMAGE_PIXELS", 10)
     with pytest.raises(PayloadTooLargeError, match="too large to decode"):
-        codec.decode_png_depth(_png(_depth_mm(8, 8)), max_pixels=MAX_PIXELS)
+        codec.decode_mask(_png(np.ones((8, 8), np.uint8)), (8, 8), max_pixels=MAX_PIXELS)
+    with pytest.raises(PayloadTooLargeError, match="too large to decode"):
+        codec.decode_tiff_depth(_tiff(_depth_mm(8, 8)), max_pixels=MAX_PIXELS)
 
 
 def test_pillow_bomb_warning_as_error_is_413(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -143,7 +146,7 @@ def test_pillow_bomb_warning_as_error_is_413(monkeypatch: pytest.MonkeyPatch) ->
     with warnings.catch_warnings():
         warnings.simplefilter("error", Image.DecompressionBombWarning)
         with pytest.raises(PayloadTooLargeError):
-            codec.decode_png_depth(_png(_depth_mm(8, 8)), max_pixels=MAX_PIXELS)
+            codec.decode_mask(_png(np.ones((8, 8), np.uint8)), (8, 8), max_pixels=MAX_PIXELS)
 
 
 def test_pillow_bomb_warning_ignored_still_decodes(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -154,6 +157,108 @@ def test_pillow_bomb_warning_ignored_still_decodes(monkeypatch: pytest.MonkeyPat
         warnings.simplefilter("ignore", Image.DecompressionBombWarning)
         decoded = codec.decode_png_depth(_png(depth), max_pixels=MAX_PIXELS)
     np.testing.assert_array_equal(decoded, depth)
+
+
+def _chunk(kind: bytes, payload: bytes) -> bytes:
+    return (struct.pack(">I", len(payload)) + kind + payload
+            + struct.pack(">I", zlib.crc32(kind + payload)))
+
+
+def _paeth(a: int, b: int, c: int) -> int:
+    p = a + b - c
+    pa, pb, pc = abs(p - a), abs(p - b), abs(p - c)
+    return a if pa <= pb and pa <= pc else (b if pb <= pc else c)
+
+
+def _png16_filtered(depth: np.ndarray, filters: list[int], interlace: int = 0,
+                    idat_parts: int = 1) -> bytes:
+    """A 16-bit grayscale PNG of ``depth`` whose row i uses scanline filter
+    ``filters[i % len(filters)]`` (0 None, 1 Sub, 2 Up, 3 Average, 4 Paeth), its image
+    data split over ``idat_parts`` IDAT chunks: an encoder independent of Pillow's."""
+    height, width = depth.shape
+    rows = depth.astype(">u2").view(np.uint8).reshape(height, 2 * width).astype(int)
+    raw = bytearray()
+    prior = [0] * (2 * width)
+    for i, row in enumerate(rows.tolist()):
+        kind = filters[i % len(filters)]
+        line = []
+        for j, x in enumerate(row):
+            a = row[j - 2] if j >= 2 else 0
+            b = prior[j]
+            c = prior[j - 2] if j >= 2 else 0
+            predictor = (0, a, b, (a + b) // 2, _paeth(a, b, c))[kind]
+            line.append((x - predictor) % 256)
+        raw.append(kind)
+        raw.extend(line)
+        prior = row
+    data = zlib.compress(bytes(raw))
+    step = len(data) // idat_parts + 1
+    out = codec.PNG_SIGNATURE + _chunk(
+        b"IHDR", struct.pack(">IIBBBBB", width, height, 16, 0, 0, 0, interlace))
+    out += _chunk(b"tEXt", b"Comment\x00depth in millimetres")
+    for start in range(0, len(data), step):
+        out += _chunk(b"IDAT", data[start:start + step])
+    return out + _chunk(b"IEND", b"")
+
+
+@pytest.mark.parametrize("filters", [[0], [1], [2], [3], [4], [0, 1, 2, 3, 4]])
+def test_the_direct_png_reader_undoes_every_scanline_filter(filters: list[int]) -> None:
+    depth = np.random.default_rng(len(filters) * 7 + filters[0]).integers(
+        0, 65536, (9, 13)).astype(np.uint16)
+    depth[3:6, 4:9] = 700  # a flat patch: small filtered values
+    data = _png16_filtered(depth, filters, idat_parts=3)
+    decoded = codec.decode_png_depth(data, max_pixels=MAX_PIXELS)
+    assert decoded.dtype == np.uint16 and decoded.flags["C_CONTIGUOUS"]
+    np.testing.assert_array_equal(decoded, depth)
+    np.testing.assert_array_equal(np.array(Image.open(io.BytesIO(data))), depth)
+
+
+def test_the_direct_png_reader_reads_pillows_own_files() -> None:
+    depth = np.random.default_rng(3).integers(0, 65536, (48, 40)).astype(np.uint16)
+    np.testing.assert_array_equal(codec.decode_png_depth(_png(depth), max_pixels=MAX_PIXELS),
+                                  depth)
+
+
+def test_a_png_chunk_with_a_bad_crc_is_400() -> None:
+    data = bytearray(_png16_filtered(_depth_mm(), [1]))
+    data[-30] ^= 0xFF  # inside the last IDAT's payload
+    with pytest.raises(DecodeError, match="bad CRC") as info:
+        codec.decode_png_depth(bytes(data), max_pixels=MAX_PIXELS)
+    assert info.value.field == "depth.data"
+
+
+def test_png_image_data_short_of_its_header_is_400() -> None:
+    data = _png16_filtered(_depth_mm(6, 8), [0])
+    ihdr = struct.pack(">IIBBBBB", 8, 7, 16, 0, 0, 0, 0)  # one row more than it holds
+    lying = codec.PNG_SIGNATURE + _chunk(b"IHDR", ihdr) + data[8 + 25:]
+    with pytest.raises(DecodeError, match="short"):
+        codec.decode_png_depth(lying, max_pixels=MAX_PIXELS)
+
+
+def test_an_unknown_scanline_filter_is_400() -> None:
+    good = _png16_filtered(_depth_mm(2, 3), [0])
+    raw = bytes([7]) + bytes(6) + bytes([0]) + bytes(6)
+    bad = good[:8 + 25] + _chunk(b"IDAT", zlib.compress(raw)) + _chunk(b"IEND", b"")
+    with pytest.raises(DecodeError, match="scanline filter"):
+        codec.decode_png_depth(bad, max_pixels=MAX_PIXELS)
+
+
+def test_an_interlaced_png_is_left_to_pillow(monkeypatch: pytest.MonkeyPatch) -> None:
+    from service.codecs.png16 import read_png_gray16
+
+    data = _png16_filtered(_depth_mm(), [0], interlace=1)
+    assert read_png_gray16(data, 8, 6, field="depth.data") is None
+    calls = []
+    real = codec._open_with_pillow
+
+    def spy(*args, **kwargs):
+        calls.append(args[1])
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(codec, "_open_with_pillow", spy)
+    with contextlib.suppress(DecodeError):  # the bytes are not really Adam7-ordered
+        codec.decode_png_depth(data, max_pixels=MAX_PIXELS)
+    assert calls == ["PNG"]
 
 
 # --------------------------------------------------------------------------- TIFF
