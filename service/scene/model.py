@@ -429,33 +429,51 @@ def _grid(cloud: Cloud, params: SceneParams) -> _Grid:
              else np.isfinite(depth) & (depth > 0))
     z = np.where(valid, depth, np.nan)
     points = strided_rays(cloud.intrinsics, s) * z[..., None]
-    h, w = z.shape
-    # Central differences; NaN on the border, where a neighbour is missing.
-    dx = np.full((h, w, 3), np.nan)
-    dx[:, 1:-1] = points[:, 2:] - points[:, :-2]
-    dy = np.full((h, w, 3), np.nan)
-    dy[1:-1] = points[2:] - points[:-2]
-    normals = np.cross(dx, dy)
-    # Per component, not reductions over a last axis of length 3 (several times slower).
-    n0, n1, n2 = normals[..., 0], normals[..., 1], normals[..., 2]
-    with np.errstate(invalid="ignore"):
-        ok = np.isfinite(n0) & np.isfinite(n1) & np.isfinite(n2)
-        step = np.abs(z[:, 1:] - z[:, :-1]) <= params.discontinuity_m
-        ok[:, :-1] &= step
-        ok[:, 1:] &= step
-        step = np.abs(z[1:] - z[:-1]) <= params.discontinuity_m
-        ok[:-1] &= step
-        ok[1:] &= step
-    normals[~ok] = 0.0
-    norm = np.sqrt(n0 * n0 + n1 * n1 + n2 * n2)
-    ok &= norm > 0
-    normals /= np.where(ok, norm, 1.0)[..., None]
-    seen = np.nan_to_num(points)
-    # Toward the camera: a sign per cell, multiplied in (a boolean-indexed assignment
-    # over the (h, w, 3) array costs several times more).
-    away = n0 * seen[..., 0] + n1 * seen[..., 1] + n2 * seen[..., 2] > 0
-    normals *= np.where(away, -1.0, 1.0)[..., None]
+    normals, ok = _grid_normals(points, z, float(params.discontinuity_m))
     return _Grid(points, valid, normals, ok, s)
+
+
+@njit(cache=True, nogil=True)
+def _grid_normals(points: np.ndarray, z: np.ndarray, discontinuity_m: float
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """((h, w, 3) unit normals toward the camera, 0 where unknown; (h, w) bool known)
+    of the grid's points (h, w, 3) (NaN where no reading), depths ``z`` (h, w): the
+    cross product of the central differences along the row and the column, known where
+    it is finite and non-zero and no neighbour's depth steps by more than
+    ``discontinuity_m`` (the border cells, lacking a neighbour, are unknown)."""
+    h, w = z.shape
+    normals = np.zeros((h, w, 3))
+    ok = np.zeros((h, w), dtype=np.bool_)
+    for i in range(1, h - 1):
+        for j in range(1, w - 1):
+            # Every neighbour's depth within the step (False for a missing one).
+            zc = z[i, j]
+            if not (abs(z[i, j + 1] - zc) <= discontinuity_m
+                    and abs(zc - z[i, j - 1]) <= discontinuity_m
+                    and abs(z[i + 1, j] - zc) <= discontinuity_m
+                    and abs(zc - z[i - 1, j]) <= discontinuity_m):
+                continue
+            a0 = points[i, j + 1, 0] - points[i, j - 1, 0]
+            a1 = points[i, j + 1, 1] - points[i, j - 1, 1]
+            a2 = points[i, j + 1, 2] - points[i, j - 1, 2]
+            b0 = points[i + 1, j, 0] - points[i - 1, j, 0]
+            b1 = points[i + 1, j, 1] - points[i - 1, j, 1]
+            b2 = points[i + 1, j, 2] - points[i - 1, j, 2]
+            n0 = a1 * b2 - a2 * b1
+            n1 = a2 * b0 - a0 * b2
+            n2 = a0 * b1 - a1 * b0
+            if not (np.isfinite(n0) and np.isfinite(n1) and np.isfinite(n2)):
+                continue
+            norm = math.sqrt(n0 * n0 + n1 * n1 + n2 * n2)
+            if not norm > 0:
+                continue
+            n0, n1, n2 = n0 / norm, n1 / norm, n2 / norm
+            # Toward the camera at the origin.
+            sign = -1.0 if (n0 * points[i, j, 0] + n1 * points[i, j, 1]
+                            + n2 * points[i, j, 2]) > 0 else 1.0
+            normals[i, j, 0], normals[i, j, 1], normals[i, j, 2] = n0 * sign, n1 * sign, n2 * sign
+            ok[i, j] = True
+    return normals, ok
 
 
 def _find_support(

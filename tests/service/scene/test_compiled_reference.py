@@ -93,3 +93,53 @@ def test_the_compiled_instance_lookup_equals_the_array_passes() -> None:
     got = _instance_at(uv, labels, 4.0)
     np.testing.assert_array_equal(got, _reference_instance_at(uv, labels, 4.0))
     assert np.any(got >= 0) and np.any(got < 0)
+
+
+def _reference_grid_normals(points: np.ndarray, z: np.ndarray, discontinuity_m: float):
+    """The scene grid's normals as array passes (the formulation they replaced)."""
+    h, w = z.shape
+    dx = np.full((h, w, 3), np.nan)
+    dx[:, 1:-1] = points[:, 2:] - points[:, :-2]
+    dy = np.full((h, w, 3), np.nan)
+    dy[1:-1] = points[2:] - points[:-2]
+    normals = np.cross(dx, dy)
+    n0, n1, n2 = normals[..., 0], normals[..., 1], normals[..., 2]
+    with np.errstate(invalid="ignore"):
+        ok = np.isfinite(n0) & np.isfinite(n1) & np.isfinite(n2)
+        step = np.abs(z[:, 1:] - z[:, :-1]) <= discontinuity_m
+        ok[:, :-1] &= step
+        ok[:, 1:] &= step
+        step = np.abs(z[1:] - z[:-1]) <= discontinuity_m
+        ok[:-1] &= step
+        ok[1:] &= step
+    normals[~ok] = 0.0
+    norm = np.sqrt(n0 * n0 + n1 * n1 + n2 * n2)
+    ok &= norm > 0
+    normals /= np.where(ok, norm, 1.0)[..., None]
+    seen = np.nan_to_num(points)
+    away = n0 * seen[..., 0] + n1 * seen[..., 1] + n2 * seen[..., 2] > 0
+    normals *= np.where(away, -1.0, 1.0)[..., None]
+    return normals, ok
+
+
+def test_the_compiled_grid_normals_equal_the_array_passes() -> None:
+    """A rendered box and can with noise, holes and a depth step, at the scene grid's
+    stride: the same normals and known cells bit for bit."""
+    from service.geometry.camera import CameraIntrinsics, strided_rays
+    from service.geometry.synthetic import Box, Cylinder, Scene, look_at, render_depth
+    from service.scene.model import _grid_normals
+
+    intr = CameraIntrinsics(fx=600.0, fy=600.0, cx=319.5, cy=239.5, width=640, height=480)
+    scene = Scene(boxes=(Box(center_m=(0.0, 0.0, 0.05), size_m=(0.15, 0.1, 0.1)),),
+                  cylinders=(Cylinder((0.12, 0.08), 0.035, 0.12),))
+    rng = np.random.default_rng(8)
+    depth = render_depth(scene, intr, look_at([0.2, -0.3, 0.6], [0.0, 0.0, 0.0]))
+    depth = depth + rng.normal(0.0, 0.001, depth.shape)
+    depth[rng.random(depth.shape) < 0.05] = np.nan
+    z = depth[::4, ::4].astype(np.float64)
+    points = strided_rays(intr, 4) * z[..., None]
+    normals, ok = _grid_normals(points, z, 0.02)
+    want_normals, want_ok = _reference_grid_normals(points, z, 0.02)
+    np.testing.assert_array_equal(ok, want_ok)
+    np.testing.assert_array_equal(normals, want_normals)
+    assert 0.3 < ok.mean() < 1.0
