@@ -476,6 +476,26 @@ def _grid_normals(points: np.ndarray, z: np.ndarray, discontinuity_m: float
     return normals, ok
 
 
+@njit(cache=True, nogil=True)
+def _plane_votes(dist: np.ndarray, within: float, below: float
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """Per hypothesis (column of the (points, hypotheses) signed distances ``dist``):
+    (points within ``within`` of it, points below ``below``), int64, in one pass over
+    the matrix (compared in its dtype)."""
+    num, count = dist.shape
+    inside = np.zeros(count, dtype=np.int64)
+    under = np.zeros(count, dtype=np.int64)
+    for i in range(num):
+        row = dist[i]
+        for k in range(count):
+            v = row[k]
+            if abs(v) <= within:
+                inside[k] += 1
+            if v < below:
+                under[k] += 1
+    return inside, under
+
+
 def _find_support(
     points: np.ndarray, up_cam: np.ndarray | None, params: SceneParams
 ) -> Plane | None:
@@ -503,8 +523,8 @@ def _find_support(
     dist = (sub.astype(np.float32) @ normals.T.astype(np.float32)
             + offsets.astype(np.float32))
     tau = params.support_distance_m
-    counts = np.count_nonzero(np.abs(dist) <= tau, axis=0)
-    below = np.count_nonzero(dist < -3.0 * tau, axis=0) / len(sub)
+    counts, below_counts = _plane_votes(dist, dist.dtype.type(tau), dist.dtype.type(-3.0 * tau))
+    below = below_counts / len(sub)
     max_below = (params.support_max_below_fraction if up_cam is None
                  else params.support_max_below_fraction_up_known)
     eligible = (below <= max_below) & (
@@ -596,7 +616,8 @@ def _steep_planes(
         if not np.any(steep):
             return
         n, d = n[steep], d[steep]
-        counts = (np.abs(points[sub] @ n.T + d) <= params.wall_distance_m).sum(axis=0)
+        wall = params.wall_distance_m
+        counts = _plane_votes(points[sub] @ n.T + d, wall, -math.inf)[0]
         best = int(np.argmax(counts))
         inl = active & (np.abs(points @ n[best] + d[best]) <= params.wall_distance_m)
         if inl.sum() < params.wall_min_fraction * num_valid:

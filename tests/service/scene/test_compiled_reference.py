@@ -143,3 +143,19 @@ def test_the_compiled_grid_normals_equal_the_array_passes() -> None:
     np.testing.assert_array_equal(ok, want_ok)
     np.testing.assert_array_equal(normals, want_normals)
     assert 0.3 < ok.mean() < 1.0
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_the_compiled_plane_votes_equal_the_array_counts(dtype) -> None:
+    """RANSAC's votes per hypothesis, with distances on and next to the thresholds."""
+    from service.scene.model import _plane_votes
+
+    rng = np.random.default_rng(6)
+    tau = 0.006
+    dist = rng.normal(0.0, 0.01, (500, 64)).astype(dtype)
+    dist[::7, ::3] = dtype(tau)
+    dist[1::7, ::5] = dtype(-3.0 * tau)
+    dist[2::11, ::2] = np.nextafter(dtype(tau), dtype(1.0))
+    inside, under = _plane_votes(dist, dtype(tau), dtype(-3.0 * tau))
+    np.testing.assert_array_equal(inside, np.count_nonzero(np.abs(dist) <= tau, axis=0))
+    np.testing.assert_array_equal(under, np.count_nonzero(dist < -3.0 * tau, axis=0))
