@@ -691,10 +691,90 @@ def _support_behind_allowed(support_points: np.ndarray, normal: np.ndarray, offs
     return bool(spanning and behind <= params.wall_spanning_max_behind_fraction)
 
 
+@njit(cache=True, nogil=True)
+def _nan_min(a: float, b: float) -> float:
+    """``np.minimum`` of two floats: NaN if either is."""
+    if math.isnan(a) or math.isnan(b):
+        return math.nan
+    return a if a <= b else b
+
+
+@njit(cache=True, nogil=True)
+def _component_links(points: np.ndarray, normals: np.ndarray, normal_ok: np.ndarray,
+                     link: np.ndarray, slant: np.ndarray, roi: np.ndarray, hole: np.ndarray,
+                     link_spacings: float, link_spacings_unknown: float, sin_tol: float,
+                     min_slant: float, hole_bridge_cells: int
+                     ) -> tuple[np.ndarray, np.ndarray]:
+    """The edges (cell a, cell b) of the scene grid's components (flat cell ids; per-cell
+    ``points``, ``normals`` (h*w, 3), ``normal_ok``, ``link`` and ``slant`` (h*w,)):
+    ROI neighbours along a row or a column within their link distance, stretched on a
+    slanted surface where both normals are known and refused at a concave crease
+    ((n_b - n_a) . (p_b - p_a) < 0 beyond the tolerance), within the unknown-normal
+    share of it otherwise; and ROI cells k = 2 .. ``hole_bridge_cells`` apart with
+    nothing but missing depth between them, within k link distances."""
+    h, w = roi.shape
+    cap = 2 * h * w * max(1, hole_bridge_cells)
+    out_a = np.empty(cap, dtype=np.int64)
+    out_b = np.empty(cap, dtype=np.int64)
+    count = 0
+    for axis in range(2):  # along rows, then along columns
+        step = 1 if axis == 0 else w
+        for i in range(h if axis == 0 else h - 1):
+            for j in range(w - 1 if axis == 0 else w):
+                if not (roi[i, j] and (roi[i, j + 1] if axis == 0 else roi[i + 1, j])):
+                    continue
+                ia = i * w + j
+                ib = ia + step
+                d0 = points[ib, 0] - points[ia, 0]
+                d1 = points[ib, 1] - points[ia, 1]
+                d2 = points[ib, 2] - points[ia, 2]
+                dist = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+                base = _nan_min(link[ia], link[ib])
+                if normal_ok[ia] and normal_ok[ib]:
+                    scale = dist if dist > 0 else 1.0
+                    convexity = ((normals[ib, 0] - normals[ia, 0]) * (d0 / scale)
+                                 + (normals[ib, 1] - normals[ia, 1]) * (d1 / scale)
+                                 + (normals[ib, 2] - normals[ia, 2]) * (d2 / scale))
+                    # On a surface seen at a grazing angle neighbouring cells lie further
+                    # apart.
+                    cos_view = _nan_min(slant[ia], slant[ib])
+                    reach = base / (cos_view if cos_view >= min_slant or math.isnan(cos_view)
+                                    else min_slant)
+                    linked = dist <= reach and convexity >= -sin_tol
+                else:
+                    linked = (dist <= base
+                              and dist <= link_spacings_unknown * base / link_spacings)
+                if linked:
+                    out_a[count], out_b[count] = ia, ib
+                    count += 1
+    for k in range(2, hole_bridge_cells + 1):
+        for axis in (0, 1):  # down the columns, then along the rows (the array order)
+            for i in range(h - k if axis == 0 else h):
+                for j in range(w if axis == 0 else w - k):
+                    i2, j2 = (i + k, j) if axis == 0 else (i, j + k)
+                    if not (roi[i, j] and roi[i2, j2]):
+                        continue
+                    between = True
+                    for t in range(1, k):
+                        if not (hole[i + t, j] if axis == 0 else hole[i, j + t]):
+                            between = False
+                            break
+                    if not between:
+                        continue
+                    ia, ib = i * w + j, i2 * w + j2
+                    d0 = points[ib, 0] - points[ia, 0]
+                    d1 = points[ib, 1] - points[ia, 1]
+                    d2 = points[ib, 2] - points[ia, 2]
+                    if math.sqrt(d0 * d0 + d1 * d1 + d2 * d2) <= k * _nan_min(link[ia],
+                                                                              link[ib]):
+                        out_a[count], out_b[count] = ia, ib
+                        count += 1
+    return out_a[:count].copy(), out_b[:count].copy()
+
+
 def _components(grid: _Grid, roi: np.ndarray, params: SceneParams, focal: float) -> np.ndarray:
     """(h, w) int64 component label of each ROI cell, -1 elsewhere."""
     h, w = roi.shape
-    ids = np.arange(h * w).reshape(h, w)
     z = grid.points[..., 2]
     link = np.maximum(params.link_min_m, params.link_spacings * z * grid.stride / focal)
     sin_tol = math.sin(math.radians(params.concave_tolerance_deg))
@@ -708,46 +788,12 @@ def _components(grid: _Grid, roi: np.ndarray, params: SceneParams, focal: float)
     cells = np.flatnonzero(roi.reshape(-1))
     view = -points[cells] / _distance(points[cells], np.zeros(3))[:, None]
     slant[cells] = np.abs(np.einsum("ij,ij->i", view, normals[cells]))
-    rows, cols = [], []
-    for a, b in (((slice(None), slice(None, -1)), (slice(None), slice(1, None))),
-                 ((slice(None, -1), slice(None)), (slice(1, None), slice(None)))):
-        both = roi[a] & roi[b]
-        ia, ib = ids[a][both], ids[b][both]
-        d = points[ib] - points[ia]
-        dist = np.sqrt(np.einsum("ij,ij->i", d, d))
-        base = np.minimum(link_flat[ia], link_flat[ib])
-        near = dist <= base
-        unit = d / np.where(dist > 0, dist, 1.0)[:, None]
-        # Concave crease: (n_b - n_a) . (p_b - p_a) < 0 (METHOD: convexity criterion).
-        convexity = np.einsum("ij,ij->i", normals[ib] - normals[ia], unit)
-        known = normal_ok[ia] & normal_ok[ib]
-        close = dist <= params.link_spacings_unknown * base / params.link_spacings
-        # On a surface seen at a grazing angle neighbouring cells lie further apart.
-        reach = base / np.maximum(np.minimum(slant[ia], slant[ib]), MIN_SLANT_COS)
-        ok_known = (dist <= reach) & (convexity >= -sin_tol)
-        linked = np.where(known, ok_known, near & close)
-        rows.append(ia[linked])
-        cols.append(ib[linked])
-    # Bridges over holes: cells k apart along a row or column with nothing but missing
-    # depth between them (a shiny patch, a dropout streak) are linked when close in 3-D,
-    # so a patchy object stays one instance.
-    hole = ~grid.valid
-    for k in range(2, params.hole_bridge_cells + 1):
-        for axis in (0, 1):
-            a = (slice(None), slice(None, -k)) if axis else (slice(None, -k), slice(None))
-            b = (slice(None), slice(k, None)) if axis else (slice(k, None), slice(None))
-            pair = roi[a] & roi[b]
-            for j in range(1, k):
-                m = (slice(None), slice(j, j - k)) if axis else (slice(j, j - k), slice(None))
-                pair &= hole[m]
-            # Distances only for the few pairs with a hole between them.
-            ia, ib = ids[a][pair], ids[b][pair]
-            with np.errstate(invalid="ignore"):
-                near = _distance(points[ib], points[ia]) <= k * np.minimum(link_flat[ia],
-                                                                           link_flat[ib])
-            rows.append(ia[near])
-            cols.append(ib[near])
-    labels = connected_labels(h * w, np.concatenate(rows), np.concatenate(cols)).reshape(h, w)
+    ends_a, ends_b = _component_links(
+        points, normals, normal_ok, link_flat, slant, np.ascontiguousarray(roi),
+        np.ascontiguousarray(~grid.valid), float(params.link_spacings),
+        float(params.link_spacings_unknown), sin_tol, MIN_SLANT_COS,
+        int(params.hole_bridge_cells))
+    labels = connected_labels(h * w, ends_a, ends_b).reshape(h, w)
     out = np.full((h, w), -1, dtype=np.int64)
     roi_labels = labels[roi]
     uniq, inverse, counts = np.unique(roi_labels, return_inverse=True, return_counts=True)

@@ -159,3 +159,79 @@ def test_the_compiled_plane_votes_equal_the_array_counts(dtype) -> None:
     inside, under = _plane_votes(dist, dtype(tau), dtype(-3.0 * tau))
     np.testing.assert_array_equal(inside, np.count_nonzero(np.abs(dist) <= tau, axis=0))
     np.testing.assert_array_equal(under, np.count_nonzero(dist < -3.0 * tau, axis=0))
+
+
+def _reference_links(points, normals, normal_ok, link, slant, roi, hole, ls, lsu, sin_tol,
+                     min_slant, bridges):
+    """The components' links as array passes over the neighbour pairs (the formulation
+    they replaced): (a, b) flat cell ids."""
+    h, w = roi.shape
+    ids = np.arange(h * w).reshape(h, w)
+    rows, cols = [], []
+    for a, b in (((slice(None), slice(None, -1)), (slice(None), slice(1, None))),
+                 ((slice(None, -1), slice(None)), (slice(1, None), slice(None)))):
+        both = roi[a] & roi[b]
+        ia, ib = ids[a][both], ids[b][both]
+        d = points[ib] - points[ia]
+        dist = np.sqrt(np.einsum("ij,ij->i", d, d))
+        base = np.minimum(link[ia], link[ib])
+        unit = d / np.where(dist > 0, dist, 1.0)[:, None]
+        convexity = np.einsum("ij,ij->i", normals[ib] - normals[ia], unit)
+        known = normal_ok[ia] & normal_ok[ib]
+        close = dist <= lsu * base / ls
+        reach = base / np.maximum(np.minimum(slant[ia], slant[ib]), min_slant)
+        linked = np.where(known, (dist <= reach) & (convexity >= -sin_tol),
+                          (dist <= base) & close)
+        rows.append(ia[linked])
+        cols.append(ib[linked])
+    for k in range(2, bridges + 1):
+        for axis in (0, 1):
+            a = (slice(None), slice(None, -k)) if axis else (slice(None, -k), slice(None))
+            b = (slice(None), slice(k, None)) if axis else (slice(k, None), slice(None))
+            pair = roi[a] & roi[b]
+            for j in range(1, k):
+                m = (slice(None), slice(j, j - k)) if axis else (slice(j, j - k), slice(None))
+                pair &= hole[m]
+            ia, ib = ids[a][pair], ids[b][pair]
+            d = points[ib] - points[ia]
+            with np.errstate(invalid="ignore"):
+                near = np.sqrt(np.einsum("ij,ij->i", d, d)) <= k * np.minimum(link[ia], link[ib])
+            rows.append(ia[near])
+            cols.append(ib[near])
+    return np.concatenate(rows), np.concatenate(cols)
+
+
+def test_the_compiled_component_links_equal_the_array_passes() -> None:
+    """The scene model's own grid of a rendered box, can and table with noise, dropout
+    streaks and holes: the same set of links."""
+    import math
+
+    from service.geometry.camera import CameraIntrinsics, strided_rays
+    from service.geometry.synthetic import Box, Cylinder, Scene, look_at, render_depth
+    from service.scene.model import MIN_SLANT_COS, _component_links, _grid_normals
+
+    intr = CameraIntrinsics(fx=600.0, fy=600.0, cx=319.5, cy=239.5, width=640, height=480)
+    scene = Scene(boxes=(Box(center_m=(0.0, 0.0, 0.05), size_m=(0.15, 0.1, 0.1)),),
+                  cylinders=(Cylinder((0.12, 0.08), 0.035, 0.12),))
+    rng = np.random.default_rng(12)
+    depth = render_depth(scene, intr, look_at([0.25, -0.3, 0.55], [0.0, 0.0, 0.0]))
+    depth = depth + rng.normal(0.0, 0.001, depth.shape)
+    depth[rng.random(depth.shape) < 0.08] = np.nan
+    depth[:, 300:304] = np.nan  # a dropout streak the bridges cross
+    z = depth[::4, ::4].astype(np.float64)
+    points = strided_rays(intr, 4) * z[..., None]
+    normals, normal_ok = _grid_normals(points, z, 0.02)
+    valid = np.isfinite(z)
+    roi = valid & (rng.random(z.shape) < 0.9)
+    link = np.maximum(0.004, 2.5 * z * 4 / 600.0)
+    flat = points.reshape(-1, 3)
+    slant = np.zeros(z.size)
+    cells = np.flatnonzero(roi.reshape(-1))
+    view = -flat[cells] / np.linalg.norm(flat[cells], axis=1)[:, None]
+    slant[cells] = np.abs(np.einsum("ij,ij->i", view, normals.reshape(-1, 3)[cells]))
+    args = (flat, normals.reshape(-1, 3), normal_ok.reshape(-1), link.reshape(-1), slant,
+            roi, ~valid, 2.5, 1.5, math.sin(math.radians(15.0)), MIN_SLANT_COS, 3)
+    got = set(zip(*(e.tolist() for e in _component_links(*args)), strict=True))
+    want = set(zip(*(e.tolist() for e in _reference_links(*args)), strict=True))
+    assert got == want
+    assert len(got) > 5000
