@@ -122,22 +122,33 @@ def _reference_grid_normals(points: np.ndarray, z: np.ndarray, discontinuity_m: 
     return normals, ok
 
 
-def test_the_compiled_grid_normals_equal_the_array_passes() -> None:
-    """A rendered box and can with noise, holes and a depth step, at the scene grid's
-    stride: the same normals and known cells bit for bit."""
+def _rendered_grid(eye: list[float], dropout: float, seed: int, streak: bool = False
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """(points (h, w, 3), depths (h, w)) of a box and a can on a table rendered at
+    640 x 480 with 1 mm noise and dropouts, at the scene grid's stride of 4 (NaN where
+    no reading); ``streak``: a column of missing depth as well."""
     from service.geometry.camera import CameraIntrinsics, strided_rays
     from service.geometry.synthetic import Box, Cylinder, Scene, look_at, render_depth
-    from service.scene.model import _grid_normals
 
     intr = CameraIntrinsics(fx=600.0, fy=600.0, cx=319.5, cy=239.5, width=640, height=480)
     scene = Scene(boxes=(Box(center_m=(0.0, 0.0, 0.05), size_m=(0.15, 0.1, 0.1)),),
                   cylinders=(Cylinder((0.12, 0.08), 0.035, 0.12),))
-    rng = np.random.default_rng(8)
-    depth = render_depth(scene, intr, look_at([0.2, -0.3, 0.6], [0.0, 0.0, 0.0]))
+    rng = np.random.default_rng(seed)
+    depth = render_depth(scene, intr, look_at(eye, [0.0, 0.0, 0.0]))
     depth = depth + rng.normal(0.0, 0.001, depth.shape)
-    depth[rng.random(depth.shape) < 0.05] = np.nan
+    depth[rng.random(depth.shape) < dropout] = np.nan
+    if streak:
+        depth[:, 300:304] = np.nan
     z = depth[::4, ::4].astype(np.float64)
-    points = strided_rays(intr, 4) * z[..., None]
+    return strided_rays(intr, 4) * z[..., None], z
+
+
+def test_the_compiled_grid_normals_equal_the_array_passes() -> None:
+    """A rendered box and can with noise, holes and a depth step, at the scene grid's
+    stride: the same normals and known cells bit for bit."""
+    from service.scene.model import _grid_normals
+
+    points, z = _rendered_grid([0.2, -0.3, 0.6], 0.05, seed=8)
     normals, ok = _grid_normals(points, z, 0.02)
     want_normals, want_ok = _reference_grid_normals(points, z, 0.02)
     np.testing.assert_array_equal(ok, want_ok)
@@ -206,20 +217,11 @@ def test_the_compiled_component_links_equal_the_array_passes() -> None:
     streaks and holes: the same set of links."""
     import math
 
-    from service.geometry.camera import CameraIntrinsics, strided_rays
-    from service.geometry.synthetic import Box, Cylinder, Scene, look_at, render_depth
     from service.scene.model import MIN_SLANT_COS, _component_links, _grid_normals
 
-    intr = CameraIntrinsics(fx=600.0, fy=600.0, cx=319.5, cy=239.5, width=640, height=480)
-    scene = Scene(boxes=(Box(center_m=(0.0, 0.0, 0.05), size_m=(0.15, 0.1, 0.1)),),
-                  cylinders=(Cylinder((0.12, 0.08), 0.035, 0.12),))
+    # A dropout streak the bridges cross.
+    points, z = _rendered_grid([0.25, -0.3, 0.55], 0.08, seed=12, streak=True)
     rng = np.random.default_rng(12)
-    depth = render_depth(scene, intr, look_at([0.25, -0.3, 0.55], [0.0, 0.0, 0.0]))
-    depth = depth + rng.normal(0.0, 0.001, depth.shape)
-    depth[rng.random(depth.shape) < 0.08] = np.nan
-    depth[:, 300:304] = np.nan  # a dropout streak the bridges cross
-    z = depth[::4, ::4].astype(np.float64)
-    points = strided_rays(intr, 4) * z[..., None]
     normals, normal_ok = _grid_normals(points, z, 0.02)
     valid = np.isfinite(z)
     roi = valid & (rng.random(z.shape) < 0.9)
