@@ -806,6 +806,38 @@ def _components(grid: _Grid, roi: np.ndarray, params: SceneParams, focal: float)
     return out
 
 
+@njit(cache=True, nogil=True)
+def _within_steps(mask: np.ndarray, steps: int) -> np.ndarray:
+    """(h, w) bool: cells at most ``steps`` 4-neighbour steps from a True cell of
+    ``mask`` (h, w) (``scipy.ndimage.binary_dilation(mask, iterations=steps)``), by the
+    city-block distance in two sweeps."""
+    h, w = mask.shape
+    far = h + w + 1
+    dist = np.empty((h, w), dtype=np.int64)
+    for i in range(h):
+        for j in range(w):
+            if mask[i, j]:
+                dist[i, j] = 0
+            else:
+                best = far
+                if i > 0:
+                    best = min(best, dist[i - 1, j] + 1)
+                if j > 0:
+                    best = min(best, dist[i, j - 1] + 1)
+                dist[i, j] = best
+    out = np.empty((h, w), dtype=np.bool_)
+    for i in range(h - 1, -1, -1):
+        for j in range(w - 1, -1, -1):
+            best = dist[i, j]
+            if i < h - 1:
+                best = min(best, dist[i + 1, j] + 1)
+            if j < w - 1:
+                best = min(best, dist[i, j + 1] + 1)
+            dist[i, j] = best
+            out[i, j] = best <= steps
+    return out
+
+
 def _drop_flat(labels: np.ndarray, heights: np.ndarray, valid: np.ndarray,
                params: SceneParams) -> np.ndarray:
     """``labels`` without the instances that rise less than ``min_prominence_m`` above
@@ -827,7 +859,7 @@ def _drop_flat(labels: np.ndarray, heights: np.ndarray, valid: np.ndarray,
         rows = slice(max(0, box[0].start - reach), min(h, box[0].stop + reach))
         cols = slice(max(0, box[1].start - reach), min(w, box[1].stop + reach))
         mine = labels[rows, cols] == k
-        ring = ndimage.binary_dilation(mine, iterations=reach) & free[rows, cols]
+        ring = _within_steps(mine, reach) & free[rows, cols]
         if ring.any():
             top = float(np.percentile(heights[rows, cols][mine], 90))
             keep[k] = top - float(np.median(heights[rows, cols][ring])) >= params.min_prominence_m
@@ -1190,7 +1222,7 @@ def _observed_surface(cloud: Cloud, labels: np.ndarray, stride: int, params: Sce
     depth = np.asarray(cloud.depth_m, dtype=np.float32)
     valid = (cloud.valid_mask if cloud.valid_mask is not None
              else np.isfinite(depth) & (depth > 0))
-    out = np.where(valid, depth, np.nan).astype(np.float32)
+    out = np.where(valid, depth, np.float32(np.nan))  # float32 already: no copy
     rows, cols = np.nonzero(labels >= 0)
     if params.surface_smoothing_px <= 0 or len(rows) == 0:
         return out

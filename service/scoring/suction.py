@@ -255,7 +255,7 @@ class DepthSurface:
                     valid_mask = np.isfinite(depth) & (depth > 0)
             else:
                 valid_mask = np.asarray(valid_mask)[::stride, ::stride]
-            self.depth_m = np.where(valid_mask, depth, np.nan).astype(np.float32)
+            self.depth_m = np.where(valid_mask, depth, np.float32(np.nan))
         self.intrinsics = intrinsics
         self.stride = int(stride)
         self.window_samples = int(window_samples)

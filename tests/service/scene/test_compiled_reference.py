@@ -237,3 +237,17 @@ def test_the_compiled_component_links_equal_the_array_passes() -> None:
     want = set(zip(*(e.tolist() for e in _reference_links(*args)), strict=True))
     assert got == want
     assert len(got) > 5000
+
+
+@pytest.mark.parametrize("steps", [1, 2, 4])
+def test_cells_within_steps_are_scipys_dilation(steps: int) -> None:
+    from scipy import ndimage
+
+    from service.scene.model import _within_steps
+
+    rng = np.random.default_rng(steps)
+    for shape, share in (((23, 31), 0.03), ((7, 5), 0.2), ((1, 9), 0.3), ((12, 12), 0.0)):
+        mask = rng.random(shape) < share
+        mask[rng.integers(0, shape[0]), rng.integers(0, shape[1])] |= share > 0
+        np.testing.assert_array_equal(_within_steps(mask, steps),
+                                      ndimage.binary_dilation(mask, iterations=steps))
