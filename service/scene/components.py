@@ -18,6 +18,9 @@ def connected_labels(num_nodes: int, ends_a: np.ndarray, ends_b: np.ndarray) -> 
     b = np.ascontiguousarray(ends_b, dtype=np.int64).reshape(-1)
     if len(a) != len(b):
         raise ValueError(f"edge ends differ in length: {len(a)} and {len(b)}")
+    # The compiled loop does not check its indices.
+    if len(a) and (min(a.min(), b.min()) < 0 or max(a.max(), b.max()) >= num_nodes):
+        raise ValueError(f"an edge end lies outside the graph's {num_nodes} nodes")
     return _union_find_labels(int(num_nodes), a, b)
 
 

@@ -38,6 +38,12 @@ known from the image structure, so no KD-tree over the cloud is needed:
    leaves every fourth or fifth pixel row and column unread), "missing" is what the
    observed surface's hole filling leaves unread: a grid row in step with the lattice
    reads nothing, though the object there was read.
+
+The steps that are one pass over many cells or pixels (the grid's normals, RANSAC's
+votes, the components' links and labels, the flat-instance ring, the pixel-to-instance
+lookup, the observed surface's smoothing) are compiled loops (numba), each written to
+give what its array formulation gave, bit for bit (the tests keep those formulations
+as references).
 """
 
 from __future__ import annotations

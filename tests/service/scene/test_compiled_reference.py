@@ -44,9 +44,12 @@ def test_a_grid_graph_of_many_components() -> None:
     assert 100 < labels.max() < h * w
 
 
-def test_edge_ends_of_different_lengths_are_refused() -> None:
+def test_edge_ends_of_different_lengths_or_outside_the_graph_are_refused() -> None:
     with pytest.raises(ValueError, match="differ in length"):
         connected_labels(3, np.array([0, 1]), np.array([1]))
+    for a, b in (([0, 3], [1, 2]), ([0, -1], [1, 2])):
+        with pytest.raises(ValueError, match="outside the graph"):
+            connected_labels(3, np.array(a), np.array(b))
 
 
 def _reference_instance_at(uv: np.ndarray, labels: np.ndarray, stride: float) -> np.ndarray:
