@@ -144,6 +144,29 @@ class VerifiedCandidates:
 
 
 
+@njit(cache=True, nogil=True)
+def _pairs_within(owner: np.ndarray, points: np.ndarray, dist_sq: np.ndarray,
+                  limits: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The (centre, point) pairs whose squared distance is within their centre's limit
+    (``limits`` (M,), in the distances' dtype), in order: one pass instead of a mask
+    and two gathers."""
+    keep = np.empty(owner.shape[0], dtype=np.bool_)
+    count = 0
+    for k in range(owner.shape[0]):
+        keep[k] = dist_sq[k] <= limits[owner[k]]
+        count += keep[k]
+    out_owner = np.empty(count, dtype=owner.dtype)
+    out_points = np.empty((count, 3), dtype=points.dtype)
+    j = 0
+    for k in range(owner.shape[0]):
+        if keep[k]:
+            out_owner[j] = owner[k]
+            out_points[j, 0], out_points[j, 1], out_points[j, 2] = (
+                points[k, 0], points[k, 1], points[k, 2])
+            j += 1
+    return out_owner, out_points
+
+
 class GatheredSurface:
     """One gather of a surface's neighbourhoods around fixed centres at the largest
     radius any later query will use (one radius, or one per centre); later queries
@@ -175,8 +198,8 @@ class GatheredSurface:
         if np.all(wanted >= gathered):
             return self.owner, self.points
         limit = squared_radius(radius_m, self._dist_sq.dtype)
-        keep = self._dist_sq <= (limit[self.owner] if isinstance(limit, np.ndarray) else limit)
-        return self.owner[keep], self.points[keep]
+        limits = np.broadcast_to(np.asarray(limit, dtype=self._dist_sq.dtype), (num,))
+        return _pairs_within(self.owner, self.points, self._dist_sq, np.ascontiguousarray(limits))
 
     @classmethod
     def for_seal(cls, surface: Surface, contacts_m: np.ndarray, cup_radius_m: float,

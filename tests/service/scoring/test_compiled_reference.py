@@ -258,3 +258,21 @@ def test_the_compiled_cup_body_test_equals_the_array_passes():
     got = collision_mask(surface, contacts, approaches, CUP_R, params)
     np.testing.assert_array_equal(got, want)
     assert 0 < got.sum() < len(got)
+
+
+def test_a_shared_gather_filters_pairs_like_a_mask():
+    """``GatheredSurface`` answering a smaller radius: the pairs a boolean mask over its
+    squared distances keeps, in order, for one radius and one per centre."""
+    from service.scoring.verify import GatheredSurface
+
+    surface, contacts = _rendered_surface(0.1, seed=4)
+    gathered = GatheredSurface(surface, contacts[:50], 0.02)
+    rng = np.random.default_rng(1)
+    for radius in (0.011, rng.uniform(0.004, 0.02, 50)):
+        owner, points = gathered.neighbourhoods(contacts[:50], radius)
+        limit = squared_radius(radius, np.dtype(np.float32))
+        keep = gathered._dist_sq <= (limit[gathered.owner] if isinstance(limit, np.ndarray)
+                                     else limit)
+        np.testing.assert_array_equal(owner, gathered.owner[keep])
+        np.testing.assert_array_equal(points, gathered.points[keep])
+        assert 0 < keep.sum() < len(keep)
