@@ -4,9 +4,10 @@ One implementation for two users: the analytic policy scores candidates on the
 observed cloud, the dataset labeller scores dense samples of true meshes. Both hand in
 a *surface* (anything with ``neighbourhoods`` and ``sample_spacing_m``, e.g.
 ``SurfaceIndex`` over points or ``DepthSurface`` over a depth image) and batches of
-contacts; every step is a batched numpy operation over all (candidate, point) pairs,
-except the seal's pass over them and its ring arithmetic: compiled loops (numba), one
-pass over the pairs instead of a dozen array passes.
+contacts; every step is batched over all (candidate, point) pairs. The passes over
+the pairs (the seal's ring, the cup body's collision) and the depth image's window
+gather are compiled loops (numba): one pass each instead of a dozen array passes, the
+same values (the tests keep the array formulations as references).
 
 The suction frame of a candidate has its origin at the contact and z' = -approach
 (pointing out of the surface, into the cup); rho is the distance from the z' axis.
