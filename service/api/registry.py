@@ -127,7 +127,12 @@ def default_predictor_factory(policies: Mapping[str, Any], default_policy: str) 
     from service.predictor import Predictor
 
     predictor = Predictor(dict(policies), default_policy)
-    logger.info("predictor warmed up in %.0f ms", predictor.warm_up())
+    try:
+        logger.info("predictor warmed up in %.0f ms", predictor.warm_up())
+    except Exception:
+        # A policy that cannot answer the warm-up frame fails each request the same
+        # way, with the error the route maps; starting the service is not the place.
+        logger.exception("predictor warm-up failed; requests will report the error")
     return predictor
 
 

@@ -218,3 +218,17 @@ def test_warm_up_answers_every_policy_and_compiles_the_kernels() -> None:
     for kernel in (_smooth_windows, _gather_window, _ring_heights, _ring_quality,
                    _footprint_moments):
         assert kernel.signatures, kernel
+
+
+def test_a_policy_failing_its_warm_up_still_gets_a_predictor(caplog) -> None:
+    """The server starts (and each request reports the policy's error) rather than
+    dying at start-up over the warm-up frame."""
+    from service.api.registry import default_predictor_factory
+
+    class Broken(AnalyticPolicy):
+        def candidates_for_request(self, cloud, params, timings, *, scene=None):
+            raise RuntimeError("broken policy")
+
+    predictor = default_predictor_factory({"a": Broken()}, "a")
+    assert isinstance(predictor, Predictor)
+    assert "warm-up failed" in caplog.text
