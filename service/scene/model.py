@@ -875,6 +875,63 @@ def _drop_flat(labels: np.ndarray, heights: np.ndarray, valid: np.ndarray,
     return np.where(labels >= 0, new_id[np.maximum(labels, 0)], -1)
 
 
+@njit(cache=True, nogil=True)
+def _close_neighbours(points: np.ndarray, mask: np.ndarray, limit_m: float
+                      ) -> tuple[np.ndarray, np.ndarray]:
+    """The edges (flat cell ids a, b) between ``mask`` cells that neighbour along a row
+    or a column and whose points (h, w, 3) lie within ``limit_m`` (never for a missing
+    point)."""
+    h, w = mask.shape
+    out_a = np.empty(2 * h * w, dtype=np.int64)
+    out_b = np.empty(2 * h * w, dtype=np.int64)
+    count = 0
+    for i in range(h):
+        for j in range(w):
+            if not mask[i, j]:
+                continue
+            for di, dj in ((0, 1), (1, 0)):
+                i2, j2 = i + di, j + dj
+                if i2 >= h or j2 >= w or not mask[i2, j2]:
+                    continue
+                d0 = points[i2, j2, 0] - points[i, j, 0]
+                d1 = points[i2, j2, 1] - points[i, j, 1]
+                d2 = points[i2, j2, 2] - points[i, j, 2]
+                if math.sqrt(d0 * d0 + d1 * d1 + d2 * d2) <= limit_m:
+                    out_a[count], out_b[count] = i * w + j, i2 * w + j2
+                    count += 1
+    return out_a[:count].copy(), out_b[:count].copy()
+
+
+@njit(cache=True, nogil=True)
+def _touching_instances(points: np.ndarray, labels: np.ndarray, link_m: float
+                        ) -> tuple[np.ndarray, np.ndarray]:
+    """The edges (instance a, instance b) of every pair of 8-neighbouring cells (h, w)
+    of two different instances whose points (h, w, 3) lie within ``link_m``."""
+    h, w = labels.shape
+    out_a = np.empty(4 * h * w, dtype=np.int64)
+    out_b = np.empty(4 * h * w, dtype=np.int64)
+    count = 0
+    for i in range(h):
+        for j in range(w):
+            la = labels[i, j]
+            if la < 0:
+                continue
+            for di, dj in ((0, 1), (1, 0), (1, 1), (1, -1)):
+                i2, j2 = i + di, j + dj
+                if i2 >= h or j2 < 0 or j2 >= w:
+                    continue
+                lb = labels[i2, j2]
+                if lb < 0 or lb == la:
+                    continue
+                d0 = points[i2, j2, 0] - points[i, j, 0]
+                d1 = points[i2, j2, 1] - points[i, j, 1]
+                d2 = points[i2, j2, 2] - points[i, j, 2]
+                if math.sqrt(d0 * d0 + d1 * d1 + d2 * d2) <= link_m:
+                    out_a[count], out_b[count] = la, lb
+                    count += 1
+    return out_a[:count].copy(), out_b[:count].copy()
+
+
 def _cut_by_border(grid: _Grid, above: np.ndarray, steep: np.ndarray, labels: np.ndarray,
                    border: np.ndarray, num: int, params: SceneParams) -> np.ndarray:
     """(num,) bool: instances that are part of something the image border cuts.
@@ -888,18 +945,9 @@ def _cut_by_border(grid: _Grid, above: np.ndarray, steep: np.ndarray, labels: np
     cells' component reaches ``border``."""
     above = above & ~steep
     h, w = above.shape
-    ids = np.arange(h * w).reshape(h, w)
-    points = grid.points.reshape(-1, 3)
-    rows, cols = [], []
-    for a, b in (((slice(None), slice(None, -1)), (slice(None), slice(1, None))),
-                 ((slice(None, -1), slice(None)), (slice(1, None), slice(None)))):
-        pair = above[a] & above[b]
-        ia, ib = ids[a][pair], ids[b][pair]
-        with np.errstate(invalid="ignore"):
-            close = _distance(points[ib], points[ia]) <= params.cut_link_m
-        rows.append(ia[close])
-        cols.append(ib[close])
-    comp = connected_labels(h * w, np.concatenate(rows), np.concatenate(cols)).reshape(h, w)
+    ends_a, ends_b = _close_neighbours(grid.points, np.ascontiguousarray(above),
+                                       float(params.cut_link_m))
+    comp = connected_labels(h * w, ends_a, ends_b).reshape(h, w)
     reach = np.zeros(int(comp.max()) + 1, dtype=bool)
     reach[comp[above & border]] = True
     on = labels >= 0
@@ -913,20 +961,9 @@ def _touch_groups(grid: _Grid, labels: np.ndarray, num: int, link_m: float) -> n
     closer than ``link_m`` in 3-D are in one group."""
     if num == 0:
         return np.zeros(0, dtype=np.int64)
-    pairs = []
-    for a, b in (((slice(None), slice(None, -1)), (slice(None), slice(1, None))),
-                 ((slice(None, -1), slice(None)), (slice(1, None), slice(None))),
-                 ((slice(None, -1), slice(None, -1)), (slice(1, None), slice(1, None))),
-                 ((slice(None, -1), slice(1, None)), (slice(1, None), slice(None, -1)))):
-        la, lb = labels[a], labels[b]
-        # Distances only across the few boundaries between two instances.
-        sel = (la >= 0) & (lb >= 0) & (la != lb)
-        pa, pb = grid.points[a][sel], grid.points[b][sel]
-        with np.errstate(invalid="ignore"):
-            close = _distance(pb, pa) <= link_m
-        pairs.append(np.stack([la[sel][close], lb[sel][close]], axis=1))
-    edges = np.concatenate(pairs)
-    return connected_labels(num, edges[:, 0], edges[:, 1])
+    ends_a, ends_b = _touching_instances(grid.points, np.ascontiguousarray(labels),
+                                         float(link_m))
+    return connected_labels(num, ends_a, ends_b)
 
 
 def _hole_coms(unread: np.ndarray, labels: np.ndarray, num: int, unseen: np.ndarray,

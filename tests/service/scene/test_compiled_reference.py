@@ -254,3 +254,44 @@ def test_cells_within_steps_are_scipys_dilation(steps: int) -> None:
         mask[rng.integers(0, shape[0]), rng.integers(0, shape[1])] |= share > 0
         np.testing.assert_array_equal(_within_steps(mask, steps),
                                       ndimage.binary_dilation(mask, iterations=steps))
+
+
+def test_the_compiled_border_and_touch_links_equal_the_array_passes() -> None:
+    """``_cut_by_border``'s links between close neighbours and ``_touch_groups``' links
+    between touching instances, on a rendered grid with holes, against their array
+    formulations: the same sets of edges."""
+    from service.scene.model import _close_neighbours, _touching_instances
+
+    points, z = _rendered_grid([0.2, -0.35, 0.5], 0.05, seed=21)
+    h, w = z.shape
+    rng = np.random.default_rng(21)
+    mask = np.isfinite(z) & (rng.random(z.shape) < 0.95)
+    labels = np.where(mask, (np.arange(w)[None, :] // 23 + 3 * (np.arange(h)[:, None] // 29)),
+                      -1).astype(np.int64)
+    labels[rng.random(z.shape) < 0.1] = -1
+    ids = np.arange(h * w).reshape(h, w)
+    flat = points.reshape(-1, 3)
+    want = set()
+    for a, b in (((slice(None), slice(None, -1)), (slice(None), slice(1, None))),
+                 ((slice(None, -1), slice(None)), (slice(1, None), slice(None)))):
+        pair = mask[a] & mask[b]
+        ia, ib = ids[a][pair], ids[b][pair]
+        d = flat[ib] - flat[ia]
+        with np.errstate(invalid="ignore"):
+            close = np.sqrt(np.einsum("ij,ij->i", d, d)) <= 0.01
+        want |= set(zip(ia[close].tolist(), ib[close].tolist(), strict=True))
+    got = set(zip(*(e.tolist() for e in _close_neighbours(points, mask, 0.01)), strict=True))
+    assert got == want and len(got) > 1000
+    want = set()
+    for a, b in (((slice(None), slice(None, -1)), (slice(None), slice(1, None))),
+                 ((slice(None, -1), slice(None)), (slice(1, None), slice(None))),
+                 ((slice(None, -1), slice(None, -1)), (slice(1, None), slice(1, None))),
+                 ((slice(None, -1), slice(1, None)), (slice(1, None), slice(None, -1)))):
+        la, lb = labels[a], labels[b]
+        sel = (la >= 0) & (lb >= 0) & (la != lb)
+        d = points[b][sel] - points[a][sel]
+        close = np.sqrt(np.einsum("ij,ij->i", d, d)) <= 0.02
+        want |= set(zip(la[sel][close].tolist(), lb[sel][close].tolist(), strict=True))
+    got = set(zip(*(e.tolist() for e in _touching_instances(points, labels, 0.02)),
+                  strict=True))
+    assert got == want and len(got) > 5
