@@ -876,61 +876,63 @@ def _drop_flat(labels: np.ndarray, heights: np.ndarray, valid: np.ndarray,
 
 
 @njit(cache=True, nogil=True)
-def _close_neighbours(points: np.ndarray, mask: np.ndarray, limit_m: float
-                      ) -> tuple[np.ndarray, np.ndarray]:
-    """The edges (flat cell ids a, b) between ``mask`` cells that neighbour along a row
-    or a column and whose points (h, w, 3) lie within ``limit_m`` (never for a missing
-    point)."""
-    h, w = mask.shape
-    out_a = np.empty(2 * h * w, dtype=np.int64)
-    out_b = np.empty(2 * h * w, dtype=np.int64)
+def _cells_apart(points: np.ndarray, i: int, j: int, i2: int, j2: int) -> float:
+    """Distance between the points (h, w, 3) of cells (i, j) and (i2, j2), NaN where
+    either is missing (``_distance``'s sum, in its order)."""
+    d0 = points[i2, j2, 0] - points[i, j, 0]
+    d1 = points[i2, j2, 1] - points[i, j, 1]
+    d2 = points[i2, j2, 2] - points[i, j, 2]
+    return math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+
+
+#: Steps to the neighbours each cell is paired with (each pair once): along a row and a
+#: column; and, for 8-neighbours, the two diagonals.
+_STEPS_4 = np.array([[0, 1], [1, 0]], dtype=np.int64)
+_STEPS_8 = np.array([[0, 1], [1, 0], [1, 1], [1, -1]], dtype=np.int64)
+
+
+@njit(cache=True, nogil=True)
+def _near_pairs(points: np.ndarray, keys: np.ndarray, steps: np.ndarray, limit_m: float,
+                distinct: bool) -> tuple[np.ndarray, np.ndarray]:
+    """(key a, key b) of every pair of cells ``steps`` (S, 2) apart whose keys (h, w)
+    are both >= 0 (and differ, when ``distinct``) and whose points (h, w, 3) lie within
+    ``limit_m`` (never for a missing point)."""
+    h, w = keys.shape
+    out_a = np.empty(steps.shape[0] * h * w, dtype=np.int64)
+    out_b = np.empty(steps.shape[0] * h * w, dtype=np.int64)
     count = 0
     for i in range(h):
         for j in range(w):
-            if not mask[i, j]:
+            ka = keys[i, j]
+            if ka < 0:
                 continue
-            for di, dj in ((0, 1), (1, 0)):
-                i2, j2 = i + di, j + dj
-                if i2 >= h or j2 >= w or not mask[i2, j2]:
+            for s in range(steps.shape[0]):
+                i2, j2 = i + steps[s, 0], j + steps[s, 1]
+                if i2 >= h or j2 < 0 or j2 >= w:
                     continue
-                d0 = points[i2, j2, 0] - points[i, j, 0]
-                d1 = points[i2, j2, 1] - points[i, j, 1]
-                d2 = points[i2, j2, 2] - points[i, j, 2]
-                if math.sqrt(d0 * d0 + d1 * d1 + d2 * d2) <= limit_m:
-                    out_a[count], out_b[count] = i * w + j, i2 * w + j2
+                kb = keys[i2, j2]
+                if kb < 0 or (distinct and kb == ka):
+                    continue
+                if _cells_apart(points, i, j, i2, j2) <= limit_m:
+                    out_a[count], out_b[count] = ka, kb
                     count += 1
     return out_a[:count].copy(), out_b[:count].copy()
 
 
-@njit(cache=True, nogil=True)
+def _close_neighbours(points: np.ndarray, mask: np.ndarray, limit_m: float
+                      ) -> tuple[np.ndarray, np.ndarray]:
+    """The edges (flat cell ids a, b) between ``mask`` cells that neighbour along a row
+    or a column and whose points (h, w, 3) lie within ``limit_m``."""
+    ids = np.where(mask, np.arange(mask.size).reshape(mask.shape), -1)
+    return _near_pairs(points, ids, _STEPS_4, float(limit_m), False)
+
+
 def _touching_instances(points: np.ndarray, labels: np.ndarray, link_m: float
                         ) -> tuple[np.ndarray, np.ndarray]:
     """The edges (instance a, instance b) of every pair of 8-neighbouring cells (h, w)
     of two different instances whose points (h, w, 3) lie within ``link_m``."""
-    h, w = labels.shape
-    out_a = np.empty(4 * h * w, dtype=np.int64)
-    out_b = np.empty(4 * h * w, dtype=np.int64)
-    count = 0
-    for i in range(h):
-        for j in range(w):
-            la = labels[i, j]
-            if la < 0:
-                continue
-            for di, dj in ((0, 1), (1, 0), (1, 1), (1, -1)):
-                i2, j2 = i + di, j + dj
-                if i2 >= h or j2 < 0 or j2 >= w:
-                    continue
-                lb = labels[i2, j2]
-                if lb < 0 or lb == la:
-                    continue
-                d0 = points[i2, j2, 0] - points[i, j, 0]
-                d1 = points[i2, j2, 1] - points[i, j, 1]
-                d2 = points[i2, j2, 2] - points[i, j, 2]
-                if math.sqrt(d0 * d0 + d1 * d1 + d2 * d2) <= link_m:
-                    out_a[count], out_b[count] = la, lb
-                    count += 1
-    return out_a[:count].copy(), out_b[:count].copy()
-
+    return _near_pairs(points, np.ascontiguousarray(labels, dtype=np.int64), _STEPS_8,
+                       float(link_m), True)
 
 def _cut_by_border(grid: _Grid, above: np.ndarray, steep: np.ndarray, labels: np.ndarray,
                    border: np.ndarray, num: int, params: SceneParams) -> np.ndarray:
