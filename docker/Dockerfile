@@ -83,11 +83,10 @@ COPY --from=build /opt/venv /opt/venv
 
 # The root filesystem may be mounted read-only: no bytecode writes, HOME and
 # temporary files under /tmp (a tmpfs / emptyDir in compose and Kubernetes). The
-# suction model's compiled loops (numba) are compiled at start-up, during the
-# predictor's warm-up, into a cache there.
+# compiled loops (numba) are compiled at start-up, during the predictor's warm-up,
+# into numba's cache under HOME (the installed sources are not writable).
 ENV PATH=/opt/venv/bin:$PATH \
     PYTHONDONTWRITEBYTECODE=1 \
-    NUMBA_CACHE_DIR=/tmp/numba-cache \
     PYTHONUNBUFFERED=1 \
     HOME=/tmp \
     TMPDIR=/tmp \

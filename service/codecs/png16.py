@@ -15,8 +15,8 @@ import struct
 import zlib
 
 import numpy as np
-from numba import njit
 
+from service.compiled import compiled
 from service.errors import DecodeError
 
 _SIGNATURE_LENGTH = 8
@@ -73,7 +73,7 @@ def read_png_gray16(data: bytes, width: int, height: int, *, field: str) -> np.n
     return out
 
 
-@njit(cache=True, nogil=True)
+@compiled
 def _unfilter_gray16(raw: np.ndarray, stride: int, out: np.ndarray) -> bool:
     """Undo the PNG scanline filters (None, Sub, Up, Average, Paeth; 2 bytes per pixel)
     of ``raw`` (height * stride bytes, a filter byte before each row) into ``out``

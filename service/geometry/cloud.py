@@ -9,8 +9,9 @@ from __future__ import annotations
 
 import numpy as np
 import open3d as o3d
-from numba import njit
 from scipy.spatial import cKDTree
+
+from service.compiled import compiled
 
 #: KD-tree queries use both cores of the serving machine.
 KDTREE_WORKERS = -1
@@ -80,7 +81,7 @@ def voxel_downsample(points_m: np.ndarray, voxel_size_m: float) -> np.ndarray:
     return np.flatnonzero(keep)
 
 
-@njit(cache=True, nogil=True)
+@compiled
 def _voxel_cells(points: np.ndarray, voxel_size_m: float, levels: int
                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """((N, 3) int64 voxel cell of each point counted from the smallest along each axis,
@@ -110,7 +111,7 @@ def _voxel_cells(points: np.ndarray, voxel_size_m: float, levels: int
     return cells, rank, high - low + 1
 
 
-@njit(cache=True, nogil=True)
+@compiled
 def _packed_run_minima(cells: np.ndarray, rank: np.ndarray, spans: np.ndarray, levels: int
                        ) -> np.ndarray:
     """(R,) int64 the smallest packed key (voxel, rank, input position) of each run of

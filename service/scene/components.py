@@ -6,7 +6,8 @@ grids, with the same labels."""
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
+
+from service.compiled import compiled
 
 
 def connected_labels(num_nodes: int, ends_a: np.ndarray, ends_b: np.ndarray) -> np.ndarray:
@@ -24,7 +25,7 @@ def connected_labels(num_nodes: int, ends_a: np.ndarray, ends_b: np.ndarray) -> 
     return _union_find_labels(int(num_nodes), a, b)
 
 
-@njit(cache=True, nogil=True)
+@compiled
 def _root(parent: np.ndarray, node: int) -> int:
     root = node
     while parent[root] != root:
@@ -34,7 +35,7 @@ def _root(parent: np.ndarray, node: int) -> int:
     return root
 
 
-@njit(cache=True, nogil=True)
+@compiled
 def _union_find_labels(num_nodes: int, ends_a: np.ndarray, ends_b: np.ndarray) -> np.ndarray:
     parent = np.arange(num_nodes)
     for i in range(ends_a.shape[0]):

@@ -55,10 +55,10 @@ from dataclasses import dataclass, field
 from functools import cache, cached_property
 
 import numpy as np
-from numba import njit
 from scipy import ndimage
 from scipy.spatial import ConvexHull, QhullError
 
+from service.compiled import compiled
 from service.geometry.camera import strided_rays, valid_depth_mask
 from service.geometry.plane import Plane, fit_plane_lstsq
 from service.geometry.preprocess import Cloud
@@ -373,7 +373,7 @@ class Scene:
                             float(self.grid_stride))
 
 
-@njit(cache=True, nogil=True)
+@compiled
 def _instance_at(uv: np.ndarray, labels: np.ndarray, stride: float) -> np.ndarray:
     """``Scene.instance_at_pixels`` over the grid's ``labels`` (h, w): the nearest cell's
     label; where it has none but a cell of its 8-neighbourhood has one, the label of
@@ -439,7 +439,7 @@ def _grid(cloud: Cloud, params: SceneParams) -> _Grid:
     return _Grid(points, valid, normals, ok, s)
 
 
-@njit(cache=True, nogil=True)
+@compiled
 def _grid_normals(points: np.ndarray, z: np.ndarray, discontinuity_m: float
                   ) -> tuple[np.ndarray, np.ndarray]:
     """((h, w, 3) unit normals toward the camera, 0 where unknown; (h, w) bool known)
@@ -482,7 +482,7 @@ def _grid_normals(points: np.ndarray, z: np.ndarray, discontinuity_m: float
     return normals, ok
 
 
-@njit(cache=True, nogil=True)
+@compiled
 def _plane_votes(dist: np.ndarray, within: float, below: float
                  ) -> tuple[np.ndarray, np.ndarray]:
     """Per hypothesis (column of the (points, hypotheses) signed distances ``dist``):
@@ -697,7 +697,7 @@ def _support_behind_allowed(support_points: np.ndarray, normal: np.ndarray, offs
     return bool(spanning and behind <= params.wall_spanning_max_behind_fraction)
 
 
-@njit(cache=True, nogil=True)
+@compiled
 def _nan_min(a: float, b: float) -> float:
     """``np.minimum`` of two floats: NaN if either is."""
     if math.isnan(a) or math.isnan(b):
@@ -705,7 +705,7 @@ def _nan_min(a: float, b: float) -> float:
     return a if a <= b else b
 
 
-@njit(cache=True, nogil=True)
+@compiled
 def _component_links(points: np.ndarray, normals: np.ndarray, normal_ok: np.ndarray,
                      link: np.ndarray, slant: np.ndarray, roi: np.ndarray, hole: np.ndarray,
                      link_spacings: float, link_spacings_unknown: float, sin_tol: float,
@@ -812,7 +812,7 @@ def _components(grid: _Grid, roi: np.ndarray, params: SceneParams, focal: float)
     return out
 
 
-@njit(cache=True, nogil=True)
+@compiled
 def _within_steps(mask: np.ndarray, steps: int) -> np.ndarray:
     """(h, w) bool: cells at most ``steps`` 4-neighbour steps from a True cell of
     ``mask`` (h, w) (``scipy.ndimage.binary_dilation(mask, iterations=steps)``), by the
@@ -875,7 +875,7 @@ def _drop_flat(labels: np.ndarray, heights: np.ndarray, valid: np.ndarray,
     return np.where(labels >= 0, new_id[np.maximum(labels, 0)], -1)
 
 
-@njit(cache=True, nogil=True)
+@compiled
 def _cells_apart(points: np.ndarray, i: int, j: int, i2: int, j2: int) -> float:
     """Distance between the points (h, w, 3) of cells (i, j) and (i2, j2), NaN where
     either is missing (``_distance``'s sum, in its order)."""
@@ -891,7 +891,7 @@ _STEPS_4 = np.array([[0, 1], [1, 0]], dtype=np.int64)
 _STEPS_8 = np.array([[0, 1], [1, 0], [1, 1], [1, -1]], dtype=np.int64)
 
 
-@njit(cache=True, nogil=True)
+@compiled
 def _near_pairs(points: np.ndarray, keys: np.ndarray, steps: np.ndarray, limit_m: float,
                 distinct: bool) -> tuple[np.ndarray, np.ndarray]:
     """(key a, key b) of every pair of cells ``steps`` (S, 2) apart whose keys (h, w)
@@ -1150,7 +1150,7 @@ def smoothed_depth(depth_m: np.ndarray, valid: np.ndarray | None, radius_px: int
                            fill_min_readings is not None)
 
 
-@njit(cache=True, nogil=True)
+@compiled
 def _row_sums(src: np.ndarray, dst: np.ndarray, radius_px: int) -> None:
     """``dst[j]`` = the sum of ``src`` over columns j - r .. j + r in order, the edge
     values repeated outside the row."""
@@ -1169,7 +1169,7 @@ def _row_sums(src: np.ndarray, dst: np.ndarray, radius_px: int) -> None:
             dst[j] += src[min(max(j - radius_px + k, 0), w - 1)]
 
 
-@njit(cache=True, nogil=True)
+@compiled
 def _column_means(rows: np.ndarray, i: int, radius_px: int, dst: np.ndarray) -> None:
     """``dst`` = the mean of row sums ``rows`` (H, W) over rows i - r .. i + r (added in
     order, the edge rows repeated outside the image)."""
@@ -1186,7 +1186,7 @@ def _column_means(rows: np.ndarray, i: int, radius_px: int, dst: np.ndarray) -> 
         dst[j] /= area
 
 
-@njit(cache=True, nogil=True)
+@compiled
 def _box_sums(values: np.ndarray, radius_px: int) -> np.ndarray:
     """Means over the (2r+1)^2 window of each pixel of (H, W) float32 ``values``, the
     edge pixels repeated outside the image: a row pass then a column pass, each adding
@@ -1202,7 +1202,7 @@ def _box_sums(values: np.ndarray, radius_px: int) -> np.ndarray:
     return out
 
 
-@njit(cache=True, nogil=True)
+@compiled
 def _smooth_windows(depth: np.ndarray, ok: np.ndarray, radius_px: int, ref: np.float32,
                     max_var: np.float32, fill_min: np.float32, fill: bool) -> np.ndarray:
     """``smoothed_depth``'s window statistics and choice per pixel, in float32 about

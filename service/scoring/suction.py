@@ -41,9 +41,9 @@ from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
-from numba import njit
 from scipy.spatial import cKDTree
 
+from service.compiled import compiled
 from service.geometry.camera import CameraIntrinsics, pixel_rays, project, ray_planes
 from service.types import DEFAULT_CUP_RADIUS_M
 
@@ -186,7 +186,7 @@ def _window_offsets(n: int) -> np.ndarray:
 
 
 
-@njit(cache=True, nogil=True)
+@compiled
 def _gather_window(uv: np.ndarray, stride: np.ndarray, offsets: np.ndarray,
                    depth_flat: np.ndarray, rays_x: np.ndarray, rays_y: np.ndarray,
                    width: int, height: int, centres: np.ndarray, limits: np.ndarray
@@ -523,7 +523,7 @@ def _ring_seal(
     return _ring_quality(heights, intruded, max_gap, chord, float(params.fit_coefficient))
 
 
-@njit(cache=True, nogil=True)
+@compiled
 def _ring_heights(owner: np.ndarray, points: np.ndarray, contacts: np.ndarray,
                   frames: np.ndarray, band: np.ndarray, r: float, height_window: float,
                   intrusion: float, bins: int) -> tuple[np.ndarray, np.ndarray]:
@@ -555,7 +555,7 @@ def _ring_heights(owner: np.ndarray, points: np.ndarray, contacts: np.ndarray,
     return heights, intruded
 
 
-@njit(cache=True, nogil=True)
+@compiled
 def _ring_quality(heights: np.ndarray, intruded: np.ndarray, max_gap: np.ndarray,
                   chord: float, fit_coefficient: float) -> tuple[np.ndarray, np.ndarray]:
     """(seal (M,), gaps (M,) bool) of the rings' bin heights (M, B) (-inf: empty):
@@ -662,7 +662,7 @@ def collision_mask(
                      float(near), float(far), float(cup_radius_m) ** 2)
 
 
-@njit(cache=True, nogil=True)
+@compiled
 def _cup_hits(owner: np.ndarray, points: np.ndarray, contacts: np.ndarray, frames: np.ndarray,
               near: float, far: float, radius_sq: float) -> np.ndarray:
     """(M,) bool: some (contact, point) pair's point lies in its contact's cup body,

@@ -37,8 +37,8 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field, fields, replace
 
 import numpy as np
-from numba import njit
 
+from service.compiled import compiled
 from service.geometry.camera import CameraIntrinsics, pixels_in_mask, project
 from service.geometry.cloud import box_mask
 from service.geometry.normals import smallest_eigenvectors
@@ -144,7 +144,7 @@ class VerifiedCandidates:
 
 
 
-@njit(cache=True, nogil=True)
+@compiled
 def _pairs_within(owner: np.ndarray, points: np.ndarray, dist_sq: np.ndarray,
                   limits: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The (centre, point) pairs whose squared distance is within their centre's limit
@@ -231,7 +231,7 @@ def seal_query_radius(
     return seal_query_radius_m(spacing, cup_radius_m, params)
 
 
-@njit(cache=True, nogil=True)
+@compiled
 def _footprint_moments(owner: np.ndarray, points: np.ndarray, contacts: np.ndarray
                        ) -> tuple[np.ndarray, np.ndarray]:
     """(readings (M,) float64, covariances (M, 3, 3)) of each contact's (M, 3) readings,
