@@ -1187,27 +1187,11 @@ def _column_means(rows: np.ndarray, i: int, radius_px: int, dst: np.ndarray) -> 
 
 
 @compiled
-def _box_sums(values: np.ndarray, radius_px: int) -> np.ndarray:
-    """Means over the (2r+1)^2 window of each pixel of (H, W) float32 ``values``, the
-    edge pixels repeated outside the image: a row pass then a column pass, each adding
-    the window's values in order, then one division by the window's size (the float32
-    values of ``scipy.ndimage.uniform_filter(mode="nearest")`` up to rounding)."""
-    h, w = values.shape
-    rows = np.empty((h, w), dtype=np.float32)
-    for i in range(h):
-        _row_sums(values[i], rows[i], radius_px)
-    out = np.empty((h, w), dtype=np.float32)
-    for i in range(h):
-        _column_means(rows, i, radius_px, out[i])
-    return out
-
-
-@compiled
 def _smooth_windows(depth: np.ndarray, ok: np.ndarray, radius_px: int, ref: np.float32,
                     max_var: np.float32, fill_min: np.float32, fill: bool) -> np.ndarray:
     """``smoothed_depth``'s window statistics and choice per pixel, in float32 about
-    ``ref``, as ``_box_sums`` of the readings' mask, their depths and squares would
-    give them (the window means are taken a row at a time)."""
+    ``ref``: the window means (``_row_sums`` then ``_column_means``) of the readings'
+    mask, their depths and squares, taken a row at a time."""
     h, w = depth.shape
     zc = np.empty(w, dtype=np.float32)
     zc2 = np.empty(w, dtype=np.float32)

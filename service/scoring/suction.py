@@ -302,8 +302,7 @@ class DepthSurface:
         offsets = self._offsets[np.max(np.abs(self._offsets), axis=1) <= half]
         offsets = offsets[np.sum(offsets.astype(np.int64) ** 2, axis=1) <= (half + 1) ** 2]
         height, width = self.depth_m.shape
-        with np.errstate(invalid="ignore", over="ignore"):
-            limit = squared_radius(radius_m, np.dtype(np.float32))
+        limit = squared_radius(radius_m, np.dtype(np.float32))
         limits = np.broadcast_to(np.asarray(limit, dtype=np.float32), (len(centres),))
         return _gather_window(uv, stride, np.ascontiguousarray(offsets, dtype=np.int64),
                               self._depth_flat, self._rays_x, self._rays_y, width, height,
@@ -433,29 +432,6 @@ def seal_query_radius_m(spacing: np.ndarray | None, cup_radius_m: float,
         return math.hypot(cup_radius_m + params.ring_band_m, height)
     band = ring_band_m(spacing, 1.0 if stretch is None else stretch, params)
     return np.hypot(cup_radius_m + band, height)
-
-
-def pair_counts(owner: np.ndarray, num: int) -> np.ndarray | None:
-    """Pairs per centre (num,) where ``owner`` ascends (the order every
-    ``Surface.neighbourhoods`` gather here returns), else None: what ``per_pair`` needs to
-    repeat rows instead of indexing them."""
-    owner = np.asarray(owner)
-    if len(owner) == 0 or owner[0] < 0 or not bool(np.all(owner[1:] >= owner[:-1])):
-        return None
-    counts = np.bincount(owner, minlength=num)
-    return counts if len(counts) == num else None
-
-
-def per_pair(values: np.ndarray, owner: np.ndarray,
-             counts: np.ndarray | None = None) -> np.ndarray:
-    """``values[owner]``: the row of each (centre, point) pair's centre, as a run-length
-    repeat of the rows where ``owner`` ascends (several times faster than the fancy
-    index, the same values). ``counts``: ``pair_counts(owner, len(values))`` when the
-    caller has it."""
-    counts = pair_counts(owner, len(values)) if counts is None else counts
-    if counts is None:
-        return values[owner]
-    return np.repeat(values, counts, axis=0)
 
 
 def seal_scores(

@@ -14,8 +14,9 @@ from service.scene import build_scene
 from service.scene.model import (
     WARN_UP_FROM_PLANE,
     SceneParams,
-    _box_sums,
+    _column_means,
     _reads_in_a_lattice,
+    _row_sums,
     smoothed_depth,
 )
 
@@ -144,7 +145,18 @@ def test_sparse_readings_count_as_a_wider_sample_spacing() -> None:
     assert abs(float(ratio[0]) - np.sqrt(2.0)) < 0.1
 
 
-def test_box_sums_are_scipys_nearest_mode_uniform_filter():
+def _box_mean(values: np.ndarray, radius: int) -> np.ndarray:
+    """The smoothing's window means: its row sums, then its column means."""
+    rows = np.empty_like(values)
+    for i in range(values.shape[0]):
+        _row_sums(values[i], rows[i], radius)
+    out = np.empty_like(values)
+    for i in range(values.shape[0]):
+        _column_means(rows, i, radius, out[i])
+    return out
+
+
+def test_the_smoothings_window_means_are_scipys_nearest_mode_uniform_filter():
     from scipy import ndimage
 
     rng = np.random.default_rng(5)
@@ -153,13 +165,13 @@ def test_box_sums_are_scipys_nearest_mode_uniform_filter():
         mask = (rng.random((31, 47)) > 0.4).astype(np.float32)
         for x in (values, mask):
             want = ndimage.uniform_filter(x, 2 * radius + 1, mode="nearest")
-            got = _box_sums(x, radius)
+            got = _box_mean(x, radius)
             assert got.dtype == np.float32 and got.shape == x.shape
             assert np.allclose(got, want, rtol=0, atol=1e-7)
 
 
 def _reference_box_mean(values: np.ndarray, radius: int) -> np.ndarray:
-    """Window means as sums of shifted views (the array formulation of ``_box_sums``)."""
+    """Window means as sums of shifted views (the array formulation of ``_box_mean``)."""
     size = 2 * radius + 1
     h, w = values.shape
     padded = np.pad(values, radius, mode="edge")

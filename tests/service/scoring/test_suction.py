@@ -14,8 +14,6 @@ from service.scoring.suction import (
     DepthSurface,
     SuctionModelParams,
     SurfaceIndex,
-    pair_counts,
-    per_pair,
     score_suction,
     seal_scores,
     suction_frames,
@@ -234,23 +232,6 @@ def test_depth_surface_seals_like_the_dense_model_on_a_rendered_box() -> None:
     assert seal[0] == pytest.approx(1.0, abs=1e-6)
     assert seal[1] == pytest.approx(closed_form_tilt_seal(10.0), abs=0.04)
     assert seal[2] == 0.0
-
-
-def test_per_pair_is_the_fancy_index_in_any_owner_order():
-    rng = np.random.default_rng(2)
-    values = rng.normal(size=(7, 3, 3))
-    ascending = np.sort(rng.integers(0, 7, 200))
-    ascending[:5] = 0  # runs, and centres with no pair at all
-    shuffled = rng.permutation(ascending)
-    for owner in (ascending, shuffled, ascending[:1], ascending[:0], np.array([6, 6, 6])):
-        assert np.array_equal(per_pair(values, owner), values[owner])
-        counts = pair_counts(owner, len(values))
-        assert np.array_equal(per_pair(values, owner, counts), values[owner])
-    # Counts (the repeat) only for ascending owners; anything else is indexed.
-    assert np.array_equal(pair_counts(ascending, 7), np.bincount(ascending, minlength=7))
-    assert pair_counts(shuffled, 7) is None and pair_counts(ascending[:0], 7) is None
-    with pytest.raises(IndexError):
-        per_pair(values, np.array([0, 3, 9]))
 
 
 def _plane_depth(intr: CameraIntrinsics, normal: np.ndarray, point: np.ndarray) -> np.ndarray:
