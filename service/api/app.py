@@ -39,6 +39,7 @@ from service.api.registry import (
     load_learned_model,
 )
 from service.api.routes import feedback, health, models, pages, predict, score
+from service.codecs.depth import warm_up as warm_up_decoders
 from service.feedback.service import FeedbackService
 from service.settings import Settings
 
@@ -87,6 +88,9 @@ def create_app(
             PolicyRegistry.load, settings, model_loader=model_loader,
             analytic_factory=analytic_factory, predictor_factory=predictor_factory,
         )
+        # The predictor warms its own compiled loops (``Predictor.warm_up``); the route's
+        # PNG reader is warmed here.
+        await run_in_threadpool(warm_up_decoders)
         limiter = InferenceLimiter(
             settings.max_inflight, settings.max_queue,
             retry_after_s=settings.retry_after_s,

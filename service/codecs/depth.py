@@ -176,6 +176,14 @@ def decode_png_depth(data: bytes, *, max_pixels: int, field: str = "depth.data")
     return _native(array, np.dtype(np.uint16))
 
 
+def warm_up() -> None:
+    """Decode a tiny 16-bit PNG: the compiled PNG reader is compiled (or loaded from its
+    cache) at start-up instead of in the first request that sends one."""
+    buffer = io.BytesIO()
+    Image.fromarray(np.arange(4, dtype=np.uint16).reshape(2, 2)).save(buffer, format="PNG")
+    decode_png_depth(buffer.getvalue(), max_pixels=4)
+
+
 def decode_tiff_depth(data: bytes, *, max_pixels: int, field: str = "depth") -> np.ndarray:
     """16-bit grayscale (or 32-bit float, metres) TIFF bytes → (H, W) uint16 / float32."""
     if data[:4] not in TIFF_MAGICS:

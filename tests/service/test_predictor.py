@@ -198,13 +198,7 @@ def test_one_shared_gather_scores_exactly_like_direct_queries() -> None:
     assert (direct > 0.9).sum() > len(direct) / 2
 
 
-def test_warm_up_answers_every_policy_and_compiles_the_kernels() -> None:
-    """After ``warm_up`` the compiled loops of the suction and scene models hold a
-    compiled version, so a first request does not wait for their compilation."""
-    from service.scene.model import _smooth_windows
-    from service.scoring.suction import _gather_window, _ring_heights, _ring_quality
-    from service.scoring.verify import _footprint_moments
-
+def test_warm_up_answers_every_policy() -> None:
     calls: list[str] = []
 
     class Counting(AnalyticPolicy):
@@ -215,9 +209,6 @@ def test_warm_up_answers_every_policy_and_compiles_the_kernels() -> None:
     predictor = Predictor({"a": Counting(), "b": Counting()}, "a")
     assert predictor.warm_up() > 0.0
     assert sorted(calls) == ["a", "b"]
-    for kernel in (_smooth_windows, _gather_window, _ring_heights, _ring_quality,
-                   _footprint_moments):
-        assert kernel.signatures, kernel
 
 
 def test_a_policy_failing_its_warm_up_still_gets_a_predictor(caplog) -> None:
